@@ -1,0 +1,147 @@
+//! The contract between the volgrasp engine and the stages it runs.
+//!
+//! A stage kind is a type implementing [`Stage`]: a pure function of its typed
+//! [`Stage::Params`], its input tables and the [`Context`] (seed, threads, progress,
+//! cancellation). The engine never looks inside params or tables; it only hashes them,
+//! caches them and hands them on. Stage crates depend on this crate, never on the engine.
+
+mod context;
+mod table;
+
+pub use arrow_array;
+pub use arrow_schema;
+pub use context::{Context, Progress, ProgressSink};
+pub use table::{Inputs, Outputs, TableBuilder, column};
+
+use std::path::{Path, PathBuf};
+
+use serde::{Serialize, de::DeserializeOwned};
+
+/// A named input or output of a stage kind, with a line of documentation.
+#[derive(Debug, Clone, Copy)]
+pub struct Slot {
+    pub name: &'static str,
+    pub doc: &'static str,
+}
+
+/// Why a stage could not produce its outputs.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// Ctrl-C (or the engine) asked the stage to stop.
+    #[error("cancelled")]
+    Cancelled,
+    /// Something about the inputs, params or files is wrong; the message says what.
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl StageError {
+    pub fn msg(message: impl Into<String>) -> Self {
+        StageError::Failed(message.into())
+    }
+}
+
+/// A param that deserialized but does not make sense, or failed to deserialize.
+/// `path` is the dotted key inside the stage's table (e.g. `views`, `source.dir`),
+/// so the engine can point at the line in the pipeline file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamError {
+    pub path: String,
+    pub message: String,
+}
+
+impl ParamError {
+    pub fn new(path: impl Into<String>, message: impl Into<String>) -> Self {
+        ParamError { path: path.into(), message: message.into() }
+    }
+}
+
+/// A stage kind. Implement this, add one line to a registry, and pipelines can use it.
+///
+/// `Params` must use `#[serde(default, deny_unknown_fields)]` so that unknown keys are
+/// errors and omitted keys take documented defaults; the engine hashes the params with
+/// defaults filled in, so writing a default explicitly does not change the cache key.
+pub trait Stage: Send + Sync + 'static {
+    type Params: Serialize + DeserializeOwned + Default + Send + Sync + 'static;
+
+    /// The name used as `kind = "..."` in pipeline files.
+    const KIND: &'static str;
+    /// Bump whenever a change to the code changes the outputs: it invalidates the cache.
+    const VERSION: u32;
+    /// One paragraph for `volgrasp kinds`.
+    const DOC: &'static str;
+    const INPUTS: &'static [Slot];
+    /// The first output is the stage's main output: the one `in = { x = "stage" }` names.
+    const OUTPUTS: &'static [Slot];
+
+    /// Checks beyond what the types say (ranges, combinations). Runs before any stage runs.
+    fn validate(&self, _params: &Self::Params) -> Result<(), ParamError> {
+        Ok(())
+    }
+
+    /// Files outside the cache that the stage reads (a folder of meshes, say), resolved
+    /// against the pipeline file's folder. Their content is hashed into the cache key.
+    fn external_files(&self, _params: &Self::Params, _base: &Path) -> Result<Vec<PathBuf>, StageError> {
+        Ok(Vec::new())
+    }
+
+    fn run(&self, params: &Self::Params, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError>;
+}
+
+/// The object-safe face of a [`Stage`], which the engine's registry holds.
+/// Params travel as canonical JSON (sorted keys, defaults filled in).
+pub trait DynStage: Send + Sync {
+    fn kind(&self) -> &'static str;
+    fn version(&self) -> u32;
+    fn doc(&self) -> &'static str;
+    fn inputs(&self) -> &'static [Slot];
+    fn outputs(&self) -> &'static [Slot];
+    /// The params with every default filled in.
+    fn default_params(&self) -> serde_json::Value;
+    /// Type-checks `raw` (the stage's table less `kind` and `in`) and fills in defaults.
+    fn resolve_params(&self, raw: serde_json::Value) -> Result<serde_json::Value, ParamError>;
+    fn external_files(&self, params: &serde_json::Value, base: &Path) -> Result<Vec<PathBuf>, StageError>;
+    fn run(&self, params: &serde_json::Value, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError>;
+}
+
+impl<S: Stage> DynStage for S {
+    fn kind(&self) -> &'static str {
+        S::KIND
+    }
+    fn version(&self) -> u32 {
+        S::VERSION
+    }
+    fn doc(&self) -> &'static str {
+        S::DOC
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        S::INPUTS
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        S::OUTPUTS
+    }
+    fn default_params(&self) -> serde_json::Value {
+        serde_json::to_value(S::Params::default()).expect("params serialize to JSON")
+    }
+    fn resolve_params(&self, raw: serde_json::Value) -> Result<serde_json::Value, ParamError> {
+        let params = typed::<S::Params>(raw)?;
+        self.validate(&params)?;
+        Ok(serde_json::to_value(&params).expect("params serialize to JSON"))
+    }
+    fn external_files(&self, params: &serde_json::Value, base: &Path) -> Result<Vec<PathBuf>, StageError> {
+        let params = typed::<S::Params>(params.clone()).map_err(|e| StageError::msg(e.message))?;
+        Stage::external_files(self, &params, base)
+    }
+    fn run(&self, params: &serde_json::Value, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
+        let params = typed::<S::Params>(params.clone()).map_err(|e| StageError::msg(e.message))?;
+        Stage::run(self, &params, inputs, ctx)
+    }
+}
+
+fn typed<P: DeserializeOwned>(raw: serde_json::Value) -> Result<P, ParamError> {
+    serde_path_to_error::deserialize(raw).map_err(|err| {
+        let path = err.path().to_string();
+        let path = if path == "." { String::new() } else { path };
+        ParamError::new(path, err.into_inner().to_string())
+    })
+}

@@ -1,0 +1,94 @@
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_schema::{Field, Schema};
+
+use crate::StageError;
+
+/// The tables a stage receives, by input slot name.
+#[derive(Default)]
+pub struct Inputs {
+    tables: BTreeMap<String, RecordBatch>,
+}
+
+impl Inputs {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn with(mut self, slot: &str, table: RecordBatch) -> Self {
+        self.tables.insert(slot.to_string(), table);
+        self
+    }
+
+    pub fn insert(&mut self, slot: &str, table: RecordBatch) {
+        self.tables.insert(slot.to_string(), table);
+    }
+
+    pub fn get(&self, slot: &str) -> Result<&RecordBatch, StageError> {
+        self.tables.get(slot).ok_or_else(|| StageError::msg(format!("input `{slot}` was not connected")))
+    }
+}
+
+/// The tables a stage produces, by output name, and a few lines for the run summary.
+#[derive(Default)]
+pub struct Outputs {
+    pub tables: BTreeMap<String, RecordBatch>,
+    pub summary: Vec<String>,
+}
+
+impl Outputs {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn with(mut self, name: &str, table: RecordBatch) -> Self {
+        self.tables.insert(name.to_string(), table);
+        self
+    }
+
+    /// A line the engine prints after the run, e.g. "36 objects in 6 categories".
+    pub fn summary(mut self, line: impl Into<String>) -> Self {
+        self.summary.push(line.into());
+        self
+    }
+}
+
+/// Builds a table column by column; every column is non-nullable.
+#[derive(Default)]
+pub struct TableBuilder {
+    fields: Vec<Field>,
+    columns: Vec<ArrayRef>,
+}
+
+impl TableBuilder {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn column(mut self, name: &str, array: impl Array + 'static) -> Self {
+        self.fields.push(Field::new(name, array.data_type().clone(), array.null_count() > 0));
+        self.columns.push(Arc::new(array));
+        self
+    }
+
+    pub fn build(self) -> Result<RecordBatch, StageError> {
+        let schema = Arc::new(Schema::new(self.fields));
+        if self.columns.is_empty() {
+            return Ok(RecordBatch::new_empty(schema));
+        }
+        RecordBatch::try_new(schema, self.columns).map_err(|e| StageError::msg(format!("building a table: {e}")))
+    }
+}
+
+/// The column `name` of `table`, as the array type `A`, or an error that names both.
+pub fn column<'t, A: Array + 'static>(table: &'t RecordBatch, name: &str) -> Result<&'t A, StageError> {
+    let array = table.column_by_name(name).ok_or_else(|| {
+        let have: Vec<_> = table.schema().fields().iter().map(|f| f.name().clone()).collect();
+        StageError::msg(format!("input table has no column `{name}` (it has: {})", have.join(", ")))
+    })?;
+    array.as_any().downcast_ref::<A>().ok_or_else(|| {
+        StageError::msg(format!("column `{name}` has type {}, not the type this stage reads", array.data_type()))
+    })
+}
