@@ -1,1 +1,15 @@
+//! The volgrasp engine: pipeline files, the content-addressed cache, the scheduler, and
+//! the command line. What each stage computes lives in the `stages/` crates; the engine
+//! meets them only through `volgrasp_api` and [`registry`].
 
+pub mod cache;
+pub mod cli;
+pub mod diagnostic;
+pub mod export;
+pub mod pipeline;
+pub mod progress;
+pub mod registry;
+pub mod run;
+
+pub use registry::Registry;
+pub use volgrasp_api as api;

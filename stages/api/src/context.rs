@@ -35,14 +35,29 @@ pub struct Context<'a> {
 static NEVER_CANCELLED: AtomicBool = AtomicBool::new(false);
 
 impl<'a> Context<'a> {
-    pub fn new(seed: u64, base_dir: &'a Path, sink: &'a dyn ProgressSink, cancel: &'a AtomicBool) -> Self {
-        Context { seed, base_dir, sink, cancel }
+    pub fn new(
+        seed: u64,
+        base_dir: &'a Path,
+        sink: &'a dyn ProgressSink,
+        cancel: &'a AtomicBool,
+    ) -> Self {
+        Context {
+            seed,
+            base_dir,
+            sink,
+            cancel,
+        }
     }
 
     /// A context that reports nothing and is never cancelled: for tests and examples.
     pub fn quiet(seed: u64) -> Context<'static> {
         static SILENT: Silent = Silent;
-        Context { seed, base_dir: Path::new("."), sink: &SILENT, cancel: &NEVER_CANCELLED }
+        Context {
+            seed,
+            base_dir: Path::new("."),
+            sink: &SILENT,
+            cancel: &NEVER_CANCELLED,
+        }
     }
 
     pub fn seed(&self) -> u64 {
@@ -78,7 +93,11 @@ impl<'a> Context<'a> {
 
     /// Long loops call this between items so Ctrl-C stops a stage promptly.
     pub fn check_cancelled(&self) -> Result<(), StageError> {
-        if self.cancel.load(Ordering::Relaxed) { Err(StageError::Cancelled) } else { Ok(()) }
+        if self.cancel.load(Ordering::Relaxed) {
+            Err(StageError::Cancelled)
+        } else {
+            Ok(())
+        }
     }
 }
 

@@ -11,7 +11,7 @@ mod table;
 pub use arrow_array;
 pub use arrow_schema;
 pub use context::{Context, Progress, ProgressSink};
-pub use table::{Inputs, Outputs, TableBuilder, column};
+pub use table::{Inputs, Outputs, TableBuilder, column, list_column, list_values};
 
 use std::path::{Path, PathBuf};
 
@@ -52,7 +52,10 @@ pub struct ParamError {
 
 impl ParamError {
     pub fn new(path: impl Into<String>, message: impl Into<String>) -> Self {
-        ParamError { path: path.into(), message: message.into() }
+        ParamError {
+            path: path.into(),
+            message: message.into(),
+        }
     }
 }
 
@@ -81,11 +84,20 @@ pub trait Stage: Send + Sync + 'static {
 
     /// Files outside the cache that the stage reads (a folder of meshes, say), resolved
     /// against the pipeline file's folder. Their content is hashed into the cache key.
-    fn external_files(&self, _params: &Self::Params, _base: &Path) -> Result<Vec<PathBuf>, StageError> {
+    fn external_files(
+        &self,
+        _params: &Self::Params,
+        _base: &Path,
+    ) -> Result<Vec<PathBuf>, StageError> {
         Ok(Vec::new())
     }
 
-    fn run(&self, params: &Self::Params, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError>;
+    fn run(
+        &self,
+        params: &Self::Params,
+        inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError>;
 }
 
 /// The object-safe face of a [`Stage`], which the engine's registry holds.
@@ -100,8 +112,17 @@ pub trait DynStage: Send + Sync {
     fn default_params(&self) -> serde_json::Value;
     /// Type-checks `raw` (the stage's table less `kind` and `in`) and fills in defaults.
     fn resolve_params(&self, raw: serde_json::Value) -> Result<serde_json::Value, ParamError>;
-    fn external_files(&self, params: &serde_json::Value, base: &Path) -> Result<Vec<PathBuf>, StageError>;
-    fn run(&self, params: &serde_json::Value, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError>;
+    fn external_files(
+        &self,
+        params: &serde_json::Value,
+        base: &Path,
+    ) -> Result<Vec<PathBuf>, StageError>;
+    fn run(
+        &self,
+        params: &serde_json::Value,
+        inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError>;
 }
 
 impl<S: Stage> DynStage for S {
@@ -128,11 +149,20 @@ impl<S: Stage> DynStage for S {
         self.validate(&params)?;
         Ok(serde_json::to_value(&params).expect("params serialize to JSON"))
     }
-    fn external_files(&self, params: &serde_json::Value, base: &Path) -> Result<Vec<PathBuf>, StageError> {
+    fn external_files(
+        &self,
+        params: &serde_json::Value,
+        base: &Path,
+    ) -> Result<Vec<PathBuf>, StageError> {
         let params = typed::<S::Params>(params.clone()).map_err(|e| StageError::msg(e.message))?;
         Stage::external_files(self, &params, base)
     }
-    fn run(&self, params: &serde_json::Value, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
+    fn run(
+        &self,
+        params: &serde_json::Value,
+        inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError> {
         let params = typed::<S::Params>(params.clone()).map_err(|e| StageError::msg(e.message))?;
         Stage::run(self, &params, inputs, ctx)
     }

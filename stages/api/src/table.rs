@@ -27,7 +27,9 @@ impl Inputs {
     }
 
     pub fn get(&self, slot: &str) -> Result<&RecordBatch, StageError> {
-        self.tables.get(slot).ok_or_else(|| StageError::msg(format!("input `{slot}` was not connected")))
+        self.tables
+            .get(slot)
+            .ok_or_else(|| StageError::msg(format!("input `{slot}` was not connected")))
     }
 }
 
@@ -68,7 +70,11 @@ impl TableBuilder {
     }
 
     pub fn column(mut self, name: &str, array: impl Array + 'static) -> Self {
-        self.fields.push(Field::new(name, array.data_type().clone(), array.null_count() > 0));
+        self.fields.push(Field::new(
+            name,
+            array.data_type().clone(),
+            array.null_count() > 0,
+        ));
         self.columns.push(Arc::new(array));
         self
     }
@@ -78,17 +84,65 @@ impl TableBuilder {
         if self.columns.is_empty() {
             return Ok(RecordBatch::new_empty(schema));
         }
-        RecordBatch::try_new(schema, self.columns).map_err(|e| StageError::msg(format!("building a table: {e}")))
+        RecordBatch::try_new(schema, self.columns)
+            .map_err(|e| StageError::msg(format!("building a table: {e}")))
     }
 }
 
 /// The column `name` of `table`, as the array type `A`, or an error that names both.
-pub fn column<'t, A: Array + 'static>(table: &'t RecordBatch, name: &str) -> Result<&'t A, StageError> {
+pub fn column<'t, A: Array + 'static>(
+    table: &'t RecordBatch,
+    name: &str,
+) -> Result<&'t A, StageError> {
     let array = table.column_by_name(name).ok_or_else(|| {
-        let have: Vec<_> = table.schema().fields().iter().map(|f| f.name().clone()).collect();
-        StageError::msg(format!("input table has no column `{name}` (it has: {})", have.join(", ")))
+        let have: Vec<_> = table
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| f.name().clone())
+            .collect();
+        StageError::msg(format!(
+            "input table has no column `{name}` (it has: {})",
+            have.join(", ")
+        ))
     })?;
     array.as_any().downcast_ref::<A>().ok_or_else(|| {
-        StageError::msg(format!("column `{name}` has type {}, not the type this stage reads", array.data_type()))
+        StageError::msg(format!(
+            "column `{name}` has type {}, not the type this stage reads",
+            array.data_type()
+        ))
     })
+}
+
+/// A list column from one slice of values per row (e.g. a mesh's flattened vertices).
+pub fn list_column<T: arrow_array::ArrowPrimitiveType>(
+    rows: &[Vec<T::Native>],
+) -> arrow_array::ListArray {
+    let lengths = rows.iter().map(Vec::len);
+    let offsets = arrow_buffer::OffsetBuffer::from_lengths(lengths);
+    let values: arrow_array::PrimitiveArray<T> =
+        arrow_array::PrimitiveArray::from_iter_values(rows.iter().flat_map(|r| r.iter().copied()));
+    let field = Arc::new(Field::new("item", T::DATA_TYPE, false));
+    arrow_array::ListArray::new(field, offsets, Arc::new(values), None)
+}
+
+/// Row `row` of a list column written by [`list_column`], as a slice.
+pub fn list_values<T: arrow_array::ArrowPrimitiveType>(
+    list: &arrow_array::ListArray,
+    row: usize,
+) -> Result<&[T::Native], StageError> {
+    let values = list
+        .values()
+        .as_any()
+        .downcast_ref::<arrow_array::PrimitiveArray<T>>()
+        .ok_or_else(|| {
+            StageError::msg(format!(
+                "list column holds {}, not {}",
+                list.values().data_type(),
+                T::DATA_TYPE
+            ))
+        })?;
+    let offsets = list.value_offsets();
+    let (start, end) = (offsets[row] as usize, offsets[row + 1] as usize);
+    Ok(&values.values()[start..end])
 }

@@ -18,12 +18,23 @@ impl Camera {
     /// Square pixels, principal point at the image centre, `fov_deg` across the width.
     pub fn from_fov(width: usize, height: usize, fov_deg: f64) -> Self {
         let fx = width as f64 / 2.0 / (fov_deg.to_radians() / 2.0).tan();
-        Camera { width, height, fx, fy: fx, cx: width as f64 / 2.0, cy: height as f64 / 2.0 }
+        Camera {
+            width,
+            height,
+            fx,
+            fy: fx,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+        }
     }
 
     /// The point in the camera frame seen at the centre of pixel (u, v) at depth `z`.
     pub fn unproject(&self, u: usize, v: usize, z: f64) -> Point3<f64> {
-        Point3::new((u as f64 + 0.5 - self.cx) / self.fx * z, (v as f64 + 0.5 - self.cy) / self.fy * z, z)
+        Point3::new(
+            (u as f64 + 0.5 - self.cx) / self.fx * z,
+            (v as f64 + 0.5 - self.cy) / self.fy * z,
+            z,
+        )
     }
 }
 
@@ -35,7 +46,10 @@ pub fn look_at_origin(eye: Vector3<f64>) -> Isometry3<f64> {
     let right = forward.cross(&up).normalize();
     let down = forward.cross(&right);
     let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[right, down, forward]));
-    Isometry3::from_parts(Translation3::from(eye), UnitQuaternion::from_rotation_matrix(&rotation))
+    Isometry3::from_parts(
+        Translation3::from(eye),
+        UnitQuaternion::from_rotation_matrix(&rotation),
+    )
 }
 
 /// The azimuths (degrees) of `views` cameras spread evenly over the arc from 0° to 180°

@@ -24,8 +24,16 @@ pub fn grid_to_mesh(grid: &VoxelGrid, spec: &GridSpec) -> Mesh {
     // Array point a is the centre of voxel a − 1.
     let to_metres = |p: [f32; 3], k: usize| spec.origin[k] + (p[k] as f64 - 0.5) * spec.voxel;
     let mut mesh = Mesh {
-        vertices: buffer.positions.iter().map(|&p| [to_metres(p, 0), to_metres(p, 1), to_metres(p, 2)]).collect(),
-        triangles: buffer.indices.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(),
+        vertices: buffer
+            .positions
+            .iter()
+            .map(|&p| [to_metres(p, 0), to_metres(p, 1), to_metres(p, 2)])
+            .collect(),
+        triangles: buffer
+            .indices
+            .chunks_exact(3)
+            .map(|t| [t[0], t[1], t[2]])
+            .collect(),
     };
     if mesh.signed_volume() < 0.0 {
         mesh.flip();
@@ -34,10 +42,21 @@ pub fn grid_to_mesh(grid: &VoxelGrid, spec: &GridSpec) -> Mesh {
 }
 
 /// Writes a grid as `.binvox` (run-length encoded; x slowest, then z, then y fastest).
-pub fn write_binvox(grid: &VoxelGrid, spec: &GridSpec, out: &mut impl Write) -> std::io::Result<()> {
+pub fn write_binvox(
+    grid: &VoxelGrid,
+    spec: &GridSpec,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
     let m = grid.size();
     writeln!(out, "#binvox 1\ndim {m} {m} {m}")?;
-    writeln!(out, "translate {} {} {}\nscale {}\ndata", spec.origin[0], spec.origin[1], spec.origin[2], spec.voxel * m as f64)?;
+    writeln!(
+        out,
+        "translate {} {} {}\nscale {}\ndata",
+        spec.origin[0],
+        spec.origin[1],
+        spec.origin[2],
+        spec.voxel * m as f64
+    )?;
     let mut runs = Vec::new();
     let mut current = (grid.get(0, 0, 0), 0u8);
     for x in 0..m {
@@ -58,13 +77,20 @@ pub fn write_binvox(grid: &VoxelGrid, spec: &GridSpec, out: &mut impl Write) -> 
 
 /// Writes a depth image (metres, 0 = no return) as a 16-bit grey PNG in millimetres, the
 /// convention of Open3D's `depth_scale = 1000`.
-pub fn write_depth_png(depth: &[f32], width: usize, height: usize, out: impl Write) -> Result<(), png::EncodingError> {
+pub fn write_depth_png(
+    depth: &[f32],
+    width: usize,
+    height: usize,
+    out: impl Write,
+) -> Result<(), png::EncodingError> {
     let mut encoder = png::Encoder::new(out, width as u32, height as u32);
     encoder.set_color(png::ColorType::Grayscale);
     encoder.set_depth(png::BitDepth::Sixteen);
     let mut writer = encoder.write_header()?;
-    let bytes: Vec<u8> =
-        depth.iter().flat_map(|&d| ((d as f64 * 1000.0).round().clamp(0.0, 65535.0) as u16).to_be_bytes()).collect();
+    let bytes: Vec<u8> = depth
+        .iter()
+        .flat_map(|&d| ((d as f64 * 1000.0).round().clamp(0.0, 65535.0) as u16).to_be_bytes())
+        .collect();
     writer.write_image_data(&bytes)
 }
 
@@ -90,7 +116,11 @@ mod tests {
         let mut binvox = Vec::new();
         write_binvox(&grid, &spec, &mut binvox).unwrap();
         let data = &binvox[binvox.windows(5).position(|w| w == b"data\n").unwrap() + 5..];
-        let filled: usize = data.chunks(2).filter(|r| r[0] == 1).map(|r| r[1] as usize).sum();
+        let filled: usize = data
+            .chunks(2)
+            .filter(|r| r[0] == 1)
+            .map(|r| r[1] as usize)
+            .sum();
         let total: usize = data.chunks(2).map(|r| r[1] as usize).sum();
         assert_eq!((filled, total), (64, 512));
     }

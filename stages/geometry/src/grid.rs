@@ -16,7 +16,11 @@ pub struct GridSpec {
 impl GridSpec {
     /// A cube of edge `extent` metres centred on the origin.
     pub fn centred(size: usize, extent: f64) -> Self {
-        GridSpec { size, origin: [-extent / 2.0; 3], voxel: extent / size as f64 }
+        GridSpec {
+            size,
+            origin: [-extent / 2.0; 3],
+            voxel: extent / size as f64,
+        }
     }
 
     /// A voxel's volume in cm³.
@@ -26,7 +30,11 @@ impl GridSpec {
 
     /// Grid coordinates (in voxel units) of a point in metres.
     pub fn to_grid(&self, p: Vec3) -> Vec3 {
-        [(p[0] - self.origin[0]) / self.voxel, (p[1] - self.origin[1]) / self.voxel, (p[2] - self.origin[2]) / self.voxel]
+        [
+            (p[0] - self.origin[0]) / self.voxel,
+            (p[1] - self.origin[1]) / self.voxel,
+            (p[2] - self.origin[2]) / self.voxel,
+        ]
     }
 
     /// The centre of voxel (x, y, z) in metres.
@@ -50,7 +58,10 @@ pub struct VoxelGrid {
 
 impl VoxelGrid {
     pub fn new(size: usize) -> Self {
-        VoxelGrid { size, words: vec![0; (size * size * size).div_ceil(64)] }
+        VoxelGrid {
+            size,
+            words: vec![0; (size * size * size).div_ceil(64)],
+        }
     }
 
     pub fn size(&self) -> usize {
@@ -88,13 +99,21 @@ impl VoxelGrid {
     /// Voxels occupied in both grids (sizes must match).
     pub fn intersection_count(&self, other: &VoxelGrid) -> usize {
         assert_eq!(self.size, other.size, "grids of different sizes");
-        self.words.iter().zip(&other.words).map(|(a, b)| (a & b).count_ones() as usize).sum()
+        self.words
+            .iter()
+            .zip(&other.words)
+            .map(|(a, b)| (a & b).count_ones() as usize)
+            .sum()
     }
 
     /// Voxels occupied in either grid.
     pub fn union_count(&self, other: &VoxelGrid) -> usize {
         assert_eq!(self.size, other.size, "grids of different sizes");
-        self.words.iter().zip(&other.words).map(|(a, b)| (a | b).count_ones() as usize).sum()
+        self.words
+            .iter()
+            .zip(&other.words)
+            .map(|(a, b)| (a | b).count_ones() as usize)
+            .sum()
     }
 
     /// The packed bytes (length ⌈m³/8⌉), as stored in Arrow.
@@ -107,7 +126,11 @@ impl VoxelGrid {
     pub fn from_bytes(size: usize, bytes: &[u8]) -> Result<Self, String> {
         let mut grid = VoxelGrid::new(size);
         if bytes.len() != grid.len().div_ceil(8) {
-            return Err(format!("a {size}³ grid takes {} bytes, not {}", grid.len().div_ceil(8), bytes.len()));
+            return Err(format!(
+                "a {size}³ grid takes {} bytes, not {}",
+                grid.len().div_ceil(8),
+                bytes.len()
+            ));
         }
         for (w, chunk) in grid.words.iter_mut().zip(bytes.chunks(8)) {
             let mut word = [0u8; 8];

@@ -54,7 +54,11 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
 }
 
 pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 pub fn dot(a: Vec3, b: Vec3) -> f64 {
@@ -63,7 +67,10 @@ pub fn dot(a: Vec3, b: Vec3) -> f64 {
 
 impl Mesh {
     pub fn new(vertices: Vec<Vec3>, triangles: Vec<[u32; 3]>) -> Self {
-        Mesh { vertices, triangles }
+        Mesh {
+            vertices,
+            triangles,
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -72,7 +79,11 @@ impl Mesh {
 
     pub fn triangle(&self, t: usize) -> [Vec3; 3] {
         let [a, b, c] = self.triangles[t];
-        [self.vertices[a as usize], self.vertices[b as usize], self.vertices[c as usize]]
+        [
+            self.vertices[a as usize],
+            self.vertices[b as usize],
+            self.vertices[c as usize],
+        ]
     }
 
     /// Signed volume by the divergence theorem (positive for outward triangles). For a
@@ -101,7 +112,10 @@ impl Mesh {
     pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
         let first = *self.vertices.first()?;
         Some(self.vertices.iter().fold((first, first), |(lo, hi), v| {
-            ([lo[0].min(v[0]), lo[1].min(v[1]), lo[2].min(v[2])], [hi[0].max(v[0]), hi[1].max(v[1]), hi[2].max(v[2])])
+            (
+                [lo[0].min(v[0]), lo[1].min(v[1]), lo[2].min(v[2])],
+                [hi[0].max(v[0]), hi[1].max(v[1]), hi[2].max(v[2])],
+            )
         }))
     }
 
@@ -134,7 +148,11 @@ impl Mesh {
     /// Moves the centre of the bounding box to the origin.
     pub fn center(&mut self) {
         if let Some((lo, hi)) = self.bounds() {
-            self.translate([-(lo[0] + hi[0]) / 2.0, -(lo[1] + hi[1]) / 2.0, -(lo[2] + hi[2]) / 2.0]);
+            self.translate([
+                -(lo[0] + hi[0]) / 2.0,
+                -(lo[1] + hi[1]) / 2.0,
+                -(lo[2] + hi[2]) / 2.0,
+            ]);
         }
     }
 
@@ -142,7 +160,12 @@ impl Mesh {
     pub fn append(&mut self, other: &Mesh) {
         let offset = self.vertices.len() as u32;
         self.vertices.extend_from_slice(&other.vertices);
-        self.triangles.extend(other.triangles.iter().map(|t| [t[0] + offset, t[1] + offset, t[2] + offset]));
+        self.triangles.extend(
+            other
+                .triangles
+                .iter()
+                .map(|t| [t[0] + offset, t[1] + offset, t[2] + offset]),
+        );
     }
 
     /// Drops what no solid can contain (non-finite vertices, degenerate and duplicate
@@ -242,15 +265,27 @@ impl Mesh {
     /// The inverse of [`Mesh::flat_vertices`] and [`Mesh::flat_triangles`].
     pub fn from_flat(vertices: &[f64], triangles: &[u32]) -> Result<Mesh, String> {
         if vertices.len() % 3 != 0 || triangles.len() % 3 != 0 {
-            return Err(format!("{} coordinates and {} indices are not whole triples", vertices.len(), triangles.len()));
+            return Err(format!(
+                "{} coordinates and {} indices are not whole triples",
+                vertices.len(),
+                triangles.len()
+            ));
         }
         let n = vertices.len() / 3;
         if let Some(bad) = triangles.iter().find(|&&i| i as usize >= n) {
-            return Err(format!("triangle index {bad} is out of range for {n} vertices"));
+            return Err(format!(
+                "triangle index {bad} is out of range for {n} vertices"
+            ));
         }
         Ok(Mesh {
-            vertices: vertices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-            triangles: triangles.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            vertices: vertices
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
+            triangles: triangles
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
         })
     }
 }
@@ -261,7 +296,12 @@ mod tests {
 
     fn tetra() -> Mesh {
         Mesh::new(
-            vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            vec![
+                [0.0, 0.0, 0.0],
+                [1.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0],
+                [0.0, 0.0, 1.0],
+            ],
             vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
         )
     }

@@ -8,7 +8,12 @@ use crate::mesh::Mesh;
 
 /// Depth along the optical axis (metres) at each pixel centre, row-major, 0 where no
 /// surface is seen. Triangles with a vertex closer than `near` are skipped.
-pub fn depth_image(mesh: &Mesh, camera: &Camera, camera_to_object: &Isometry3<f64>, near: f64) -> Vec<f32> {
+pub fn depth_image(
+    mesh: &Mesh,
+    camera: &Camera,
+    camera_to_object: &Isometry3<f64>,
+    near: f64,
+) -> Vec<f32> {
     let (w, h) = (camera.width, camera.height);
     let mut depth = vec![f32::INFINITY; w * h];
     let object_to_camera = camera_to_object.inverse();
@@ -18,7 +23,11 @@ pub fn depth_image(mesh: &Mesh, camera: &Camera, camera_to_object: &Isometry3<f6
         .iter()
         .map(|v| {
             let p = object_to_camera.transform_point(&Point3::new(v[0], v[1], v[2]));
-            [camera.fx * p.x / p.z + camera.cx, camera.fy * p.y / p.z + camera.cy, p.z]
+            [
+                camera.fx * p.x / p.z + camera.cx,
+                camera.fy * p.y / p.z + camera.cy,
+                p.z,
+            ]
         })
         .collect();
     for tri in &mesh.triangles {
@@ -80,7 +89,11 @@ pub fn depth_image(mesh: &Mesh, camera: &Camera, camera_to_object: &Isometry3<f6
 }
 
 /// The object-frame points seen in a depth image (pixels with depth > 0).
-pub fn back_project(depth: &[f32], camera: &Camera, camera_to_object: &Isometry3<f64>) -> Vec<[f32; 3]> {
+pub fn back_project(
+    depth: &[f32],
+    camera: &Camera,
+    camera_to_object: &Isometry3<f64>,
+) -> Vec<[f32; 3]> {
     let mut points = Vec::new();
     for v in 0..camera.height {
         for u in 0..camera.width {
@@ -113,7 +126,10 @@ mod tests {
         let points = back_project(&depth, &camera, &pose);
         assert!(!points.is_empty());
         for p in points {
-            assert!((p[1] - 0.1).abs() < 1e-4, "{p:?} is not on the face y = 0.1");
+            assert!(
+                (p[1] - 0.1).abs() < 1e-4,
+                "{p:?} is not on the face y = 0.1"
+            );
         }
     }
 }

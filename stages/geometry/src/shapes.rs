@@ -60,7 +60,11 @@ pub fn cylinder(r: f64, z0: f64, z1: f64, segments: usize) -> Mesh {
 
 /// A tube (cylinder with a coaxial hole).
 pub fn tube(r_inner: f64, r_outer: f64, z0: f64, z1: f64, segments: usize) -> Mesh {
-    revolve(&[[r_inner, z0], [r_outer, z0], [r_outer, z1], [r_inner, z1]], true, segments)
+    revolve(
+        &[[r_inner, z0], [r_outer, z0], [r_outer, z1], [r_inner, z1]],
+        true,
+        segments,
+    )
 }
 
 /// A torus about the z axis: ring radius `major`, tube radius `minor`.
@@ -76,17 +80,39 @@ pub fn torus(major: f64, minor: f64, segments: usize, tube_segments: usize) -> M
 
 /// An axis-aligned box.
 pub fn cuboid(min: Vec3, max: Vec3) -> Mesh {
-    let v = |i: usize| [if i & 1 == 0 { min[0] } else { max[0] }, if i & 2 == 0 { min[1] } else { max[1] }, if i & 4 == 0 { min[2] } else { max[2] }];
+    let v = |i: usize| {
+        [
+            if i & 1 == 0 { min[0] } else { max[0] },
+            if i & 2 == 0 { min[1] } else { max[1] },
+            if i & 4 == 0 { min[2] } else { max[2] },
+        ]
+    };
     let vertices = (0..8).map(v).collect();
-    let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
-    let triangles = quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
+    let quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let triangles = quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+        .collect();
     oriented(Mesh::new(vertices, triangles))
 }
 
 /// A prism from `z0` to `z1` whose cross-section is the polygon `radius(angle)` sampled at
 /// `segments` angles (star-shaped about the axis: gears, hexagons, sprockets), with an
 /// optional round hole of radius `hole`.
-pub fn star_prism(radius: impl Fn(f64) -> f64, hole: Option<f64>, z0: f64, z1: f64, segments: usize) -> Mesh {
+pub fn star_prism(
+    radius: impl Fn(f64) -> f64,
+    hole: Option<f64>,
+    z0: f64,
+    z1: f64,
+    segments: usize,
+) -> Mesh {
     let s = segments.max(3) as u32;
     let mut mesh = Mesh::default();
     let angle = |j: u32| TAU * j as f64 / s as f64;
@@ -99,8 +125,10 @@ pub fn star_prism(radius: impl Fn(f64) -> f64, hole: Option<f64>, z0: f64, z1: f
     let (outer_bottom, outer_top) = (0, s);
     for j in 0..s {
         let k = (j + 1) % s;
-        mesh.triangles.push([outer_bottom + j, outer_bottom + k, outer_top + k]);
-        mesh.triangles.push([outer_bottom + j, outer_top + k, outer_top + j]);
+        mesh.triangles
+            .push([outer_bottom + j, outer_bottom + k, outer_top + k]);
+        mesh.triangles
+            .push([outer_bottom + j, outer_top + k, outer_top + j]);
     }
     match hole {
         Some(rh) => {
@@ -114,13 +142,19 @@ pub fn star_prism(radius: impl Fn(f64) -> f64, hole: Option<f64>, z0: f64, z1: f
             let (inner_bottom, inner_top) = (inner, inner + s);
             for j in 0..s {
                 let k = (j + 1) % s;
-                mesh.triangles.push([inner_bottom + j, inner_top + k, inner_bottom + k]);
-                mesh.triangles.push([inner_bottom + j, inner_top + j, inner_top + k]);
+                mesh.triangles
+                    .push([inner_bottom + j, inner_top + k, inner_bottom + k]);
+                mesh.triangles
+                    .push([inner_bottom + j, inner_top + j, inner_top + k]);
                 // Annular caps between the hole and the outline.
-                mesh.triangles.push([outer_bottom + j, inner_bottom + k, outer_bottom + k]);
-                mesh.triangles.push([outer_bottom + j, inner_bottom + j, inner_bottom + k]);
-                mesh.triangles.push([outer_top + j, outer_top + k, inner_top + k]);
-                mesh.triangles.push([outer_top + j, inner_top + k, inner_top + j]);
+                mesh.triangles
+                    .push([outer_bottom + j, inner_bottom + k, outer_bottom + k]);
+                mesh.triangles
+                    .push([outer_bottom + j, inner_bottom + j, inner_bottom + k]);
+                mesh.triangles
+                    .push([outer_top + j, outer_top + k, inner_top + k]);
+                mesh.triangles
+                    .push([outer_top + j, inner_top + k, inner_top + j]);
             }
         }
         None => {
@@ -129,8 +163,10 @@ pub fn star_prism(radius: impl Fn(f64) -> f64, hole: Option<f64>, z0: f64, z1: f
             mesh.vertices.push([0.0, 0.0, z1]);
             for j in 0..s {
                 let k = (j + 1) % s;
-                mesh.triangles.push([centre, outer_bottom + k, outer_bottom + j]);
-                mesh.triangles.push([centre + 1, outer_top + j, outer_top + k]);
+                mesh.triangles
+                    .push([centre, outer_bottom + k, outer_bottom + j]);
+                mesh.triangles
+                    .push([centre + 1, outer_top + j, outer_top + k]);
             }
         }
     }
@@ -166,7 +202,11 @@ mod tests {
             cuboid([0.0; 3], [1.0, 2.0, 3.0]),
             star_prism(|a| 0.1 + 0.01 * (8.0 * a).cos(), Some(0.03), 0.0, 0.02, 64),
             star_prism(|_| 0.1, None, 0.0, 0.02, 6),
-            revolve(&[[0.0, 0.0], [0.1, 0.0], [0.05, 0.1], [0.0, 0.1]], false, 24),
+            revolve(
+                &[[0.0, 0.0], [0.1, 0.0], [0.05, 0.1], [0.0, 0.1]],
+                false,
+                24,
+            ),
         ];
         for (i, s) in shapes.iter().enumerate() {
             assert_eq!(s.boundary_edges(), 0, "shape {i} is open");

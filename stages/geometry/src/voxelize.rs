@@ -7,8 +7,13 @@ use crate::mesh::{Mesh, Vec3};
 /// so that two triangles sharing an edge get exactly opposite values: no column that
 /// passes through a shared edge is counted twice or missed.
 fn edge_function(a: [f64; 2], b: [f64; 2], p: [f64; 2]) -> f64 {
-    let value = |a: [f64; 2], b: [f64; 2]| (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]);
-    if (a[0], a[1]) <= (b[0], b[1]) { value(a, b) } else { -value(b, a) }
+    let value =
+        |a: [f64; 2], b: [f64; 2]| (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]);
+    if (a[0], a[1]) <= (b[0], b[1]) {
+        value(a, b)
+    } else {
+        -value(b, a)
+    }
 }
 
 /// The top-left rule: a point exactly on an edge of a counter-clockwise triangle belongs
@@ -139,7 +144,10 @@ mod tests {
         // Two boxes on voxel boundaries, overlapping by half: the union is exactly
         // 48 × 32 × 32 voxels, where parity filling would leave the overlap empty.
         let u = 1.0 / 64.0;
-        let mut union = cuboid([-16.0 * u, -16.0 * u, -16.0 * u], [16.0 * u, 16.0 * u, 16.0 * u]);
+        let mut union = cuboid(
+            [-16.0 * u, -16.0 * u, -16.0 * u],
+            [16.0 * u, 16.0 * u, 16.0 * u],
+        );
         union.append(&placed(union.clone(), [16.0 * u, 0.0, 0.0]));
         let spec = GridSpec::centred(64, 1.0);
         assert_eq!(solid(&union, &spec).count(), 48 * 32 * 32);
@@ -148,7 +156,10 @@ mod tests {
     #[test]
     fn points_outside_are_ignored() {
         let spec = GridSpec::centred(4, 1.0);
-        let g = points([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [-0.49, -0.49, -0.49]], &spec);
+        let g = points(
+            [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [-0.49, -0.49, -0.49]],
+            &spec,
+        );
         assert_eq!(g.count(), 2);
         assert!(g.get(2, 2, 2) && g.get(0, 0, 0));
     }

@@ -1,1 +1,347 @@
-// placeholder
+//! The `objects` stage: object meshes, from the built-in catalogue or a folder of files.
+
+pub mod catalogue;
+
+use std::path::{Path, PathBuf};
+
+use arrow_array::types::{Float64Type, UInt32Type};
+use arrow_array::{Float64Array, RecordBatch, StringArray, UInt32Array};
+use serde::{Deserialize, Serialize};
+use volgrasp_api::{
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, list_column,
+};
+use volgrasp_geometry::io::{MESH_EXTENSIONS, read_mesh};
+use volgrasp_geometry::{Mesh, RepairReport};
+
+/// Where meshes come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Source {
+    /// `"builtin"`: the procedural catalogue.
+    Named(String),
+    /// `{ dir = "meshes" }`: every OBJ/STL/PLY/OFF file under `dir/<category>/`.
+    Folder { dir: PathBuf },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObjectsParams {
+    /// `"builtin"` (default) or `{ dir = "path" }`, relative to the pipeline file.
+    pub source: Source,
+    /// Built-in catalogue: objects per category (default 4).
+    pub per_category: usize,
+    /// Built-in catalogue: which categories (default: all six).
+    pub categories: Vec<String>,
+    /// Built-in catalogue: segments around round features (default 48).
+    pub segments: usize,
+    /// Files: multiply coordinates by this to get metres (default 1.0; 0.001 for mm).
+    pub scale: f64,
+    /// Files: move each mesh's bounding-box centre to the origin (default true; catalogue
+    /// parts are always centred).
+    pub center: bool,
+    /// Files: a file that cannot be read is an error rather than skipped (default false).
+    pub strict: bool,
+}
+
+impl Default for ObjectsParams {
+    fn default() -> Self {
+        ObjectsParams {
+            source: Source::Named("builtin".into()),
+            per_category: 4,
+            categories: catalogue::CATEGORIES
+                .iter()
+                .map(|c| c.name.to_string())
+                .collect(),
+            segments: 48,
+            scale: 1.0,
+            center: true,
+            strict: false,
+        }
+    }
+}
+
+pub struct Objects;
+
+struct Entry {
+    id: String,
+    category: String,
+    origin: String,
+    mesh: Mesh,
+    repair: RepairReport,
+}
+
+impl Stage for Objects {
+    type Params = ObjectsParams;
+    const KIND: &'static str = "objects";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Object meshes in metres: the built-in catalogue of CAD-like parts in six categories, or a folder of OBJ/STL/PLY/OFF files whose subfolder names are the categories. Junk in files (non-finite vertices, degenerate or duplicate faces) is repaired and counted.";
+    const INPUTS: &'static [Slot] = &[];
+    const OUTPUTS: &'static [Slot] = &[Slot {
+        name: "meshes",
+        doc: "object_id, category, source, vertices (flat xyz, m), triangles (flat indices), volume_m3, repair counts",
+    }];
+
+    fn validate(&self, p: &ObjectsParams) -> Result<(), ParamError> {
+        if let Source::Named(name) = &p.source
+            && name != "builtin"
+        {
+            return Err(ParamError::new(
+                "source",
+                format!(
+                    "`{name}` is not a source: write \"builtin\" or {{ dir = \"path/to/meshes\" }}"
+                ),
+            ));
+        }
+        for c in &p.categories {
+            if !catalogue::CATEGORIES.iter().any(|k| k.name == c) {
+                let names: Vec<_> = catalogue::CATEGORIES.iter().map(|k| k.name).collect();
+                return Err(ParamError::new(
+                    "categories",
+                    format!(
+                        "no category `{c}` in the catalogue (it has: {})",
+                        names.join(", ")
+                    ),
+                ));
+            }
+        }
+        if p.segments < 6 {
+            return Err(ParamError::new("segments", "needs at least 6 segments"));
+        }
+        if !(p.scale > 0.0 && p.scale.is_finite()) {
+            return Err(ParamError::new(
+                "scale",
+                format!("{} is not a positive scale", p.scale),
+            ));
+        }
+        Ok(())
+    }
+
+    fn external_files(&self, p: &ObjectsParams, base: &Path) -> Result<Vec<PathBuf>, StageError> {
+        match &p.source {
+            Source::Named(_) => Ok(Vec::new()),
+            Source::Folder { dir } => mesh_files(&base.join(dir)),
+        }
+    }
+
+    fn run(
+        &self,
+        p: &ObjectsParams,
+        _inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError> {
+        let entries = match &p.source {
+            Source::Named(_) => builtin(p, ctx)?,
+            Source::Folder { dir } => from_folder(p, &ctx.base_dir().join(dir), ctx)?,
+        };
+        let categories: std::collections::BTreeSet<_> =
+            entries.iter().map(|e| e.category.as_str()).collect();
+        let triangles: usize = entries.iter().map(|e| e.mesh.triangles.len()).sum();
+        let summary = format!(
+            "{} objects in {} categories, {} triangles",
+            entries.len(),
+            categories.len(),
+            triangles
+        );
+        Ok(Outputs::new()
+            .with("meshes", table(&entries)?)
+            .summary(summary))
+    }
+}
+
+fn builtin(p: &ObjectsParams, ctx: &Context) -> Result<Vec<Entry>, StageError> {
+    let mut entries = Vec::new();
+    for category in catalogue::CATEGORIES
+        .iter()
+        .filter(|c| p.categories.iter().any(|n| n == c.name))
+    {
+        for i in 0..p.per_category {
+            ctx.check_cancelled()?;
+            let part = category.parts[i % category.parts.len()];
+            let id = format!("{}/{part}_{i:03}", category.name);
+            let mut mesh = catalogue::build(part, &mut ctx.rng(&[id.as_bytes()]), p.segments);
+            let repair = mesh.repair();
+            entries.push(Entry {
+                id,
+                category: category.name.into(),
+                origin: format!("builtin:{part}"),
+                mesh,
+                repair,
+            });
+        }
+    }
+    Ok(entries)
+}
+
+/// Mesh files under `dir`, sorted, so the cache key and the output order are stable.
+fn mesh_files(dir: &Path) -> Result<Vec<PathBuf>, StageError> {
+    if !dir.is_dir() {
+        return Err(StageError::msg(format!(
+            "mesh folder `{}` does not exist (set `source = {{ dir = \"...\" }}` to a folder of <category>/<name>.obj|stl|ply|off files, relative to the pipeline file)",
+            dir.display()
+        )));
+    }
+    let mut files = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let listing =
+            std::fs::read_dir(&d).map_err(|e| StageError::msg(format!("{}: {e}", d.display())))?;
+        for entry in listing {
+            let path = entry
+                .map_err(|e| StageError::msg(format!("{}: {e}", d.display())))?
+                .path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if path
+                .extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| MESH_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+            {
+                files.push(path);
+            }
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(StageError::msg(format!(
+            "no mesh files in `{}` (expected <category>/<name>.{{{}}})",
+            dir.display(),
+            MESH_EXTENSIONS.join(",")
+        )));
+    }
+    Ok(files)
+}
+
+fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<Entry>, StageError> {
+    let files = mesh_files(dir)?;
+    let progress = ctx.progress("meshes", files.len() as u64);
+    let mut entries = Vec::new();
+    let mut skipped = 0;
+    for path in files {
+        ctx.check_cancelled()?;
+        progress.advance(1);
+        let relative = path.strip_prefix(dir).unwrap_or(&path);
+        let category = match relative.components().count() {
+            1 => "uncategorized".to_string(),
+            _ => relative
+                .components()
+                .next()
+                .unwrap()
+                .as_os_str()
+                .to_string_lossy()
+                .into_owned(),
+        };
+        let id = relative
+            .with_extension("")
+            .to_string_lossy()
+            .replace('\\', "/");
+        let mut mesh = match read_mesh(&path) {
+            Ok(mesh) => mesh,
+            Err(e) if p.strict => return Err(StageError::msg(format!("{e} (strict = true)"))),
+            Err(e) => {
+                ctx.warn(&format!("skipped {e}"));
+                skipped += 1;
+                continue;
+            }
+        };
+        let repair = mesh.repair();
+        if mesh.is_empty() {
+            let message = format!("{}: no usable triangles ({repair})", path.display());
+            if p.strict {
+                return Err(StageError::msg(message));
+            }
+            ctx.warn(&format!("skipped {message}"));
+            skipped += 1;
+            continue;
+        }
+        if repair.changed_anything() || repair.boundary_edges > 0 {
+            ctx.warn(&format!("{}: {repair}", path.display()));
+        }
+        mesh.scale(p.scale);
+        if p.center {
+            mesh.center();
+        }
+        entries.push(Entry {
+            id,
+            category,
+            origin: relative.to_string_lossy().into_owned(),
+            mesh,
+            repair,
+        });
+    }
+    if entries.is_empty() {
+        return Err(StageError::msg(format!(
+            "none of the mesh files in `{}` could be used ({skipped} skipped)",
+            dir.display()
+        )));
+    }
+    Ok(entries)
+}
+
+fn table(entries: &[Entry]) -> Result<RecordBatch, StageError> {
+    let count = |f: fn(&RepairReport) -> usize| {
+        UInt32Array::from_iter_values(entries.iter().map(|e| f(&e.repair) as u32))
+    };
+    TableBuilder::new()
+        .column(
+            "object_id",
+            StringArray::from_iter_values(entries.iter().map(|e| &e.id)),
+        )
+        .column(
+            "category",
+            StringArray::from_iter_values(entries.iter().map(|e| &e.category)),
+        )
+        .column(
+            "source",
+            StringArray::from_iter_values(entries.iter().map(|e| &e.origin)),
+        )
+        .column(
+            "vertices",
+            list_column::<Float64Type>(
+                &entries
+                    .iter()
+                    .map(|e| e.mesh.flat_vertices())
+                    .collect::<Vec<_>>(),
+            ),
+        )
+        .column(
+            "triangles",
+            list_column::<UInt32Type>(
+                &entries
+                    .iter()
+                    .map(|e| e.mesh.flat_triangles())
+                    .collect::<Vec<_>>(),
+            ),
+        )
+        .column(
+            "volume_m3",
+            Float64Array::from_iter_values(entries.iter().map(|e| e.mesh.signed_volume())),
+        )
+        .column("nonfinite_vertices", count(|r| r.nonfinite_vertices))
+        .column("degenerate_triangles", count(|r| r.degenerate_triangles))
+        .column("duplicate_triangles", count(|r| r.duplicate_triangles))
+        .column("boundary_edges", count(|r| r.boundary_edges))
+        .build()
+}
+
+/// Reads the meshes table back: (object_id, category, mesh) per row.
+pub fn read_meshes(table: &RecordBatch) -> Result<Vec<(String, String, Mesh)>, StageError> {
+    use volgrasp_api::{column, list_values};
+    let ids = column::<StringArray>(table, "object_id")?;
+    let categories = column::<StringArray>(table, "category")?;
+    let vertices = column::<arrow_array::ListArray>(table, "vertices")?;
+    let triangles = column::<arrow_array::ListArray>(table, "triangles")?;
+    (0..table.num_rows())
+        .map(|row| {
+            let mesh = Mesh::from_flat(
+                list_values::<Float64Type>(vertices, row)?,
+                list_values::<UInt32Type>(triangles, row)?,
+            )
+            .map_err(|e| StageError::msg(format!("object {}: {e}", ids.value(row))))?;
+            Ok((
+                ids.value(row).to_string(),
+                categories.value(row).to_string(),
+                mesh,
+            ))
+        })
+        .collect()
+}

@@ -1,1 +1,292 @@
-// placeholder
+//! The `voxels` stage (solid ground truth) and the `partials` stage (each view's points
+//! as the network's input X_i), on one metric grid per object.
+//!
+//! The grid box: with `box = "fixed"` (the default) every object gets the same cube of
+//! edge `extent_m` centred on the object frame's origin (the `objects` stage centres each
+//! mesh), so a voxel is always `(extent_m / size)³` — at the defaults 32³ and 0.32 m,
+//! exactly 1 cm³ — and volumes compare across objects. With `box = "fit"` each object
+//! gets the cube around its bounding box grown by `margin`: finer voxels for small
+//! parts, but the box then carries ground-truth size into the partial inputs.
+
+use arrow_array::types::Float32Type;
+use arrow_array::{BinaryArray, Float64Array, ListArray, RecordBatch, StringArray, UInt32Array};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use volgrasp_api::{
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
+    list_values,
+};
+use volgrasp_geometry::{GridSpec, VoxelGrid, voxelize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GridBox {
+    Fixed,
+    Fit,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VoxelsParams {
+    /// Voxels per edge, m (default 32).
+    pub size: usize,
+    /// `"fixed"` (default): one metric cube for all objects; `"fit"`: each object's own.
+    #[serde(rename = "box")]
+    pub grid_box: GridBox,
+    /// Edge of the fixed cube in metres (default 0.32).
+    pub extent_m: f64,
+    /// With `box = "fit"`: grow the bounding cube by this fraction (default 0.05).
+    pub margin: f64,
+}
+
+impl Default for VoxelsParams {
+    fn default() -> Self {
+        VoxelsParams {
+            size: 32,
+            grid_box: GridBox::Fixed,
+            extent_m: 0.32,
+            margin: 0.05,
+        }
+    }
+}
+
+pub struct Voxels;
+
+impl Stage for Voxels {
+    type Params = VoxelsParams;
+    const KIND: &'static str = "voxels";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Exact solid voxelization of each mesh (interior filled, nonzero winding rule, so overlapping parts count once): a voxel is occupied when its centre is inside. Also each object's solid volume in cm3.";
+    const INPUTS: &'static [Slot] = &[Slot {
+        name: "objects",
+        doc: "the `meshes` table of an `objects` stage",
+    }];
+    const OUTPUTS: &'static [Slot] = &[Slot {
+        name: "grids",
+        doc: "object_id, category, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied, volume_cm3, clipped",
+    }];
+
+    fn validate(&self, p: &VoxelsParams) -> Result<(), ParamError> {
+        if !(4..=512).contains(&p.size) {
+            return Err(ParamError::new(
+                "size",
+                format!("{} is not a grid size in 4..=512", p.size),
+            ));
+        }
+        if !(p.extent_m > 0.0 && p.extent_m.is_finite()) {
+            return Err(ParamError::new(
+                "extent_m",
+                format!("{} is not a positive length", p.extent_m),
+            ));
+        }
+        if !(0.0..=1.0).contains(&p.margin) {
+            return Err(ParamError::new(
+                "margin",
+                format!("{} is not a fraction in [0, 1]", p.margin),
+            ));
+        }
+        Ok(())
+    }
+
+    fn run(&self, p: &VoxelsParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
+        let objects = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
+        let progress = ctx.progress("objects", objects.len() as u64);
+        let results: Vec<(GridSpec, VoxelGrid, bool)> = objects
+            .par_iter()
+            .map(|(_, _, mesh)| {
+                ctx.check_cancelled()?;
+                let (lo, hi) = mesh.bounds().unwrap_or(([0.0; 3], [0.0; 3]));
+                let spec = match p.grid_box {
+                    GridBox::Fixed => GridSpec::centred(p.size, p.extent_m),
+                    GridBox::Fit => {
+                        let edge =
+                            (0..3).map(|k| hi[k] - lo[k]).fold(1e-6, f64::max) * (1.0 + p.margin);
+                        let centre = [0, 1, 2].map(|k| (lo[k] + hi[k]) / 2.0);
+                        GridSpec {
+                            size: p.size,
+                            origin: centre.map(|c| c - edge / 2.0),
+                            voxel: edge / p.size as f64,
+                        }
+                    }
+                };
+                let box_hi = spec.origin.map(|o| o + spec.voxel * p.size as f64);
+                let clipped = (0..3).any(|k| lo[k] < spec.origin[k] || hi[k] > box_hi[k]);
+                let grid = voxelize::solid(mesh, &spec);
+                progress.advance(1);
+                Ok((spec, grid, clipped))
+            })
+            .collect::<Result<_, StageError>>()?;
+        let clipped: Vec<&str> = objects
+            .iter()
+            .zip(&results)
+            .filter(|(_, r)| r.2)
+            .map(|(o, _)| o.0.as_str())
+            .collect();
+        if !clipped.is_empty() {
+            ctx.warn(&format!(
+                "{} objects extend beyond the grid box and are cut off (raise extent_m or use box = \"fit\"): {}",
+                clipped.len(),
+                clipped.join(", ")
+            ));
+        }
+        let volumes: Vec<f64> = results
+            .iter()
+            .map(|(s, g, _)| g.count() as f64 * s.voxel_cm3())
+            .collect();
+        let table = TableBuilder::new()
+            .column(
+                "object_id",
+                StringArray::from_iter_values(objects.iter().map(|o| &o.0)),
+            )
+            .column(
+                "category",
+                StringArray::from_iter_values(objects.iter().map(|o| &o.1)),
+            )
+            .column(
+                "size",
+                UInt32Array::from(vec![p.size as u32; objects.len()]),
+            )
+            .column(
+                "origin_x",
+                Float64Array::from_iter_values(results.iter().map(|r| r.0.origin[0])),
+            )
+            .column(
+                "origin_y",
+                Float64Array::from_iter_values(results.iter().map(|r| r.0.origin[1])),
+            )
+            .column(
+                "origin_z",
+                Float64Array::from_iter_values(results.iter().map(|r| r.0.origin[2])),
+            )
+            .column(
+                "voxel_m",
+                Float64Array::from_iter_values(results.iter().map(|r| r.0.voxel)),
+            )
+            .column(
+                "grid",
+                BinaryArray::from_iter_values(results.iter().map(|r| r.1.to_bytes())),
+            )
+            .column(
+                "occupied",
+                UInt32Array::from_iter_values(results.iter().map(|r| r.1.count() as u32)),
+            )
+            .column("volume_cm3", Float64Array::from(volumes.clone()))
+            .column(
+                "clipped",
+                arrow_array::BooleanArray::from(results.iter().map(|r| r.2).collect::<Vec<_>>()),
+            )
+            .build()?;
+        let mean = volumes.iter().sum::<f64>() / volumes.len().max(1) as f64;
+        let summary = format!(
+            "{} solid grids at {}³, mean volume {mean:.1} cm³",
+            objects.len(),
+            p.size
+        );
+        Ok(Outputs::new().with("grids", table).summary(summary))
+    }
+}
+
+/// The grid box of each object in a `grids` table, by object id.
+pub fn grid_specs(
+    table: &RecordBatch,
+) -> Result<std::collections::HashMap<String, GridSpec>, StageError> {
+    let ids = column::<StringArray>(table, "object_id")?;
+    let size = column::<UInt32Array>(table, "size")?;
+    let [x, y, z, voxel] =
+        ["origin_x", "origin_y", "origin_z", "voxel_m"].map(|c| column::<Float64Array>(table, c));
+    let (x, y, z, voxel) = (x?, y?, z?, voxel?);
+    Ok((0..table.num_rows())
+        .map(|r| {
+            let spec = GridSpec {
+                size: size.value(r) as usize,
+                origin: [x.value(r), y.value(r), z.value(r)],
+                voxel: voxel.value(r),
+            };
+            (ids.value(r).to_string(), spec)
+        })
+        .collect())
+}
+
+/// Row `row`'s grid from a table with `size` and `grid` columns.
+pub fn read_grid(table: &RecordBatch, row: usize) -> Result<VoxelGrid, StageError> {
+    let size = column::<UInt32Array>(table, "size")?.value(row) as usize;
+    VoxelGrid::from_bytes(size, column::<BinaryArray>(table, "grid")?.value(row))
+        .map_err(StageError::msg)
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PartialsParams {}
+
+pub struct Partials;
+
+impl Stage for Partials {
+    type Params = PartialsParams;
+    const KIND: &'static str = "partials";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Each view's back-projected points as an occupancy grid (a voxel is occupied when a point falls in it) on the same box as the object's solid grid: the network's input X_i.";
+    const INPUTS: &'static [Slot] = &[
+        Slot {
+            name: "scans",
+            doc: "the `views` table of a `scans` stage",
+        },
+        Slot {
+            name: "voxels",
+            doc: "the `grids` table of a `voxels` stage (for each object's grid box)",
+        },
+    ];
+    const OUTPUTS: &'static [Slot] = &[Slot {
+        name: "grids",
+        doc: "object_id, category, view, size, grid (bit-packed), occupied",
+    }];
+
+    fn run(
+        &self,
+        _: &PartialsParams,
+        inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError> {
+        let scans = inputs.get("scans")?;
+        let specs = grid_specs(inputs.get("voxels")?)?;
+        let ids = column::<StringArray>(scans, "object_id")?;
+        let points = column::<ListArray>(scans, "points")?;
+        let progress = ctx.progress("views", scans.num_rows() as u64);
+        let grids: Vec<VoxelGrid> = (0..scans.num_rows())
+            .into_par_iter()
+            .map(|row| {
+                ctx.check_cancelled()?;
+                let spec = specs.get(ids.value(row)).ok_or_else(|| {
+                    StageError::msg(format!("object `{}` was scanned but has no solid grid: are both stages fed by the same objects?", ids.value(row)))
+                })?;
+                let xyz = list_values::<Float32Type>(points, row)?;
+                let grid = voxelize::points(xyz.chunks_exact(3).map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]), spec);
+                progress.advance(1);
+                Ok(grid)
+            })
+            .collect::<Result<_, StageError>>()?;
+        let size = grids.first().map_or(0, |g| g.size() as u32);
+        let mean =
+            grids.iter().map(|g| g.count()).sum::<usize>() as f64 / grids.len().max(1) as f64;
+        let table = TableBuilder::new()
+            .column("object_id", ids.clone())
+            .column(
+                "category",
+                column::<StringArray>(scans, "category")?.clone(),
+            )
+            .column("view", column::<UInt32Array>(scans, "view")?.clone())
+            .column("size", UInt32Array::from(vec![size; grids.len()]))
+            .column(
+                "grid",
+                BinaryArray::from_iter_values(grids.iter().map(|g| g.to_bytes())),
+            )
+            .column(
+                "occupied",
+                UInt32Array::from_iter_values(grids.iter().map(|g| g.count() as u32)),
+            )
+            .build()?;
+        Ok(Outputs::new().with("grids", table).summary(format!(
+            "{} partial grids, {mean:.0} occupied voxels on average",
+            grids.len()
+        )))
+    }
+}

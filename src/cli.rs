@@ -1,0 +1,718 @@
+//! The command line: `volgrasp run | sweep | status | check | dag | show | export | gc |
+//! verify | kinds`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use arrow_array::{Array, RecordBatch};
+use clap::{Parser, Subcommand, ValueEnum};
+
+use crate::cache::Cache;
+use crate::pipeline::{PipelineFile, Plan};
+use crate::progress::Reporter;
+use crate::registry::Registry;
+use crate::run::{self, Report, RunError};
+
+#[derive(Parser)]
+#[command(
+    name = "volgrasp",
+    version,
+    about = "Declarative pipelines from partial depth views to solid volumes and task-oriented grasps"
+)]
+struct Cli {
+    /// Cache folder (default ./cache).
+    #[arg(long, global = true, env = "VOLGRASP_CACHE", default_value = "cache")]
+    cache: PathBuf,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DagFormat {
+    Text,
+    Dot,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RowFormat {
+    Table,
+    Csv,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a pipeline (or one variant), skipping stages whose outputs are cached.
+    Run {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Stages run at once (default: the number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Print one JSON document instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run the base pipeline and every variant, computing shared stages once.
+    Sweep {
+        pipeline: PathBuf,
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Say per stage whether it is fresh or stale, and why.
+    Status {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Validate a pipeline file (every variant included) without running anything.
+    Check { pipeline: PathBuf },
+    /// Print the stage graph.
+    Dag {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long, value_enum, default_value = "text")]
+        format: DagFormat,
+    },
+    /// Print a stage output's schema, rows and file.
+    Show {
+        pipeline: PathBuf,
+        stage: String,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Which output (default: the stage's main output).
+        #[arg(long)]
+        output: Option<String>,
+        /// table: a preview; csv and json: every row, for scripts.
+        #[arg(long, value_enum, default_value = "table")]
+        format: RowFormat,
+        /// Rows in the table preview.
+        #[arg(long, default_value_t = 5)]
+        rows: usize,
+    },
+    /// Write one object's grid (.ply, .obj, .binvox) or one view's depth (.png).
+    Export {
+        pipeline: PathBuf,
+        stage: String,
+        #[arg(long)]
+        object: String,
+        #[arg(long)]
+        view: Option<u32>,
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long)]
+        output: Option<String>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Remove cached files that no recorded run references.
+    Gc {
+        #[arg(long)]
+        dry_run: bool,
+    },
+    /// Check every cached file; exit non-zero naming the bad ones.
+    Verify,
+    /// List stage kinds with their inputs, outputs and default params.
+    Kinds { kind: Option<String> },
+}
+
+/// The `volgrasp` program with the built-in stage kinds.
+pub fn main() -> ExitCode {
+    main_with(Registry::builtin())
+}
+
+/// The `volgrasp` program with the stage kinds of `registry` (add your own to it).
+pub fn main_with(registry: Registry) -> ExitCode {
+    let cli = Cli::parse();
+    match dispatch(cli, &registry) {
+        Ok(code) => code,
+        Err(message) => {
+            eprintln!("{}", message.trim_end());
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn load_plan(
+    path: &Path,
+    registry: &Registry,
+    variant: Option<&str>,
+) -> Result<(PipelineFile, Plan), String> {
+    let file = PipelineFile::load(path).map_err(|e| e.to_string())?;
+    let plan = file.plan(registry, variant).map_err(|e| e.to_string())?;
+    Ok((file, plan))
+}
+
+fn open_cache(dir: &Path) -> Result<Cache, String> {
+    Cache::open(dir).map_err(|e| format!("error: cannot open the cache: {e}"))
+}
+
+fn cancel_flag() -> &'static AtomicBool {
+    static CANCEL: AtomicBool = AtomicBool::new(false);
+    static INSTALLED: std::sync::Once = std::sync::Once::new();
+    INSTALLED.call_once(|| {
+        let _ = ctrlc::set_handler(|| {
+            if CANCEL.swap(true, Ordering::SeqCst) {
+                // A second Ctrl-C: stop now. Writes are atomic, so the cache stays whole.
+                eprintln!("\nstopped");
+                std::process::exit(130);
+            }
+            eprintln!("\ninterrupting: finishing the running stages' current step (Ctrl-C again to stop at once)");
+        });
+    });
+    &CANCEL
+}
+
+fn jobs_or_default(jobs: Option<usize>) -> usize {
+    jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1)
+}
+
+fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
+    match cli.command {
+        Command::Run {
+            pipeline,
+            variant,
+            jobs,
+            json,
+        } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let cache = open_cache(&cli.cache)?;
+            run_one(&plan, &cache, jobs_or_default(jobs), json)
+        }
+        Command::Sweep {
+            pipeline,
+            jobs,
+            json,
+        } => {
+            let file = PipelineFile::load(&pipeline).map_err(|e| e.to_string())?;
+            file.check(registry).map_err(|e| e.to_string())?;
+            let cache = open_cache(&cli.cache)?;
+            let variants: Vec<Option<String>> = std::iter::once(None)
+                .chain(file.variants.iter().map(|v| Some(v.name.clone())))
+                .collect();
+            let reporter = Reporter::new();
+            let mut reports = Vec::new();
+            for v in &variants {
+                let plan = file
+                    .plan(registry, v.as_deref())
+                    .map_err(|e| e.to_string())?;
+                reporter.line(&format!("== {} / {}", plan.pipeline, plan.variant_label()));
+                match run::run(
+                    &plan,
+                    &cache,
+                    jobs_or_default(jobs),
+                    &reporter,
+                    cancel_flag(),
+                ) {
+                    Ok(r) => reports.push(r),
+                    Err(e) => return Err(run_error(e)),
+                }
+            }
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&reports).expect("reports serialize")
+                );
+            } else {
+                for r in &reports {
+                    print_report(r, None);
+                }
+                let executed: usize = reports
+                    .iter()
+                    .map(|r| r.stages.iter().filter(|s| s.state == "executed").count())
+                    .sum();
+                let distinct: std::collections::BTreeSet<_> = reports
+                    .iter()
+                    .flat_map(|r| r.stages.iter().filter_map(|s| s.key.clone()))
+                    .collect();
+                println!(
+                    "sweep: {} runs, {} distinct stage keys, {executed} stage executions",
+                    reports.len(),
+                    distinct.len()
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Status {
+            pipeline,
+            variant,
+            json,
+        } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let cache = open_cache(&cli.cache)?;
+            let report = run::status(&plan, &cache);
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).expect("reports serialize")
+                );
+            } else {
+                print_report(&report, None);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Check { pipeline } => {
+            let file = PipelineFile::load(&pipeline).map_err(|e| e.to_string())?;
+            file.check(registry).map_err(|e| e.to_string())?;
+            let plan = file.plan(registry, None).map_err(|e| e.to_string())?;
+            println!(
+                "{}: ok ({} stages, {} variants)",
+                pipeline.display(),
+                plan.stages.len(),
+                file.variants.len()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Dag {
+            pipeline,
+            variant,
+            format,
+        } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            print!("{}", dag(&plan, format));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Show {
+            pipeline,
+            stage,
+            variant,
+            output,
+            format,
+            rows,
+        } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let cache = open_cache(&cli.cache)?;
+            let (table, path, name) = output_table(&plan, &cache, &stage, output.as_deref())?;
+            match format {
+                RowFormat::Table => {
+                    println!(
+                        "{stage}.{name}: {} rows, file {}",
+                        table.num_rows(),
+                        path.display()
+                    );
+                    println!("schema:");
+                    for f in table.schema().fields() {
+                        println!("  {}: {}", f.name(), f.data_type());
+                    }
+                    print!("{}", preview(&table, rows));
+                }
+                RowFormat::Csv => print!("{}", to_csv(&table)),
+                RowFormat::Json => println!(
+                    "{}",
+                    serde_json::to_string(&to_json_rows(&table)).expect("rows serialize")
+                ),
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Export {
+            pipeline,
+            stage,
+            object,
+            view,
+            variant,
+            output,
+            out,
+        } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let cache = open_cache(&cli.cache)?;
+            let (table, _, _) = output_table(&plan, &cache, &stage, output.as_deref())?;
+            let line = crate::export::export(&table, &object, view, &out)
+                .map_err(|e| format!("error: {e}"))?;
+            println!("{line}");
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Gc { dry_run } => {
+            let cache = open_cache(&cli.cache)?;
+            let r = cache.gc(dry_run).map_err(|e| format!("error: {e}"))?;
+            let verb = if dry_run { "would remove" } else { "removed" };
+            for p in r.manifests.iter().chain(&r.artifacts) {
+                println!("{verb} {}", p.display());
+            }
+            println!(
+                "{verb} {} artifacts ({:.1} MB), {} manifests, {} temporary files",
+                r.artifacts.len(),
+                r.bytes as f64 / 1e6,
+                r.manifests.len(),
+                r.other.len()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Verify => {
+            let cache = open_cache(&cli.cache)?;
+            let r = cache.verify();
+            for bad in &r.bad {
+                println!("bad: {bad}");
+            }
+            println!("{} files checked, {} bad", r.checked, r.bad.len());
+            Ok(if r.bad.is_empty() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
+        }
+        Command::Kinds { kind } => {
+            for k in registry
+                .iter()
+                .filter(|k| kind.as_deref().is_none_or(|n| n == k.kind()))
+            {
+                println!("{} (version {})\n  {}", k.kind(), k.version(), k.doc());
+                for s in k.inputs() {
+                    println!("  in  {}: {}", s.name, s.doc);
+                }
+                for s in k.outputs() {
+                    println!("  out {}: {}", s.name, s.doc);
+                }
+                if let Some(params) = k.default_params().as_object().filter(|p| !p.is_empty()) {
+                    println!("  params (defaults):");
+                    for (name, value) in params {
+                        println!("    {name} = {value}");
+                    }
+                }
+                println!();
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+fn run_one(plan: &Plan, cache: &Cache, jobs: usize, json: bool) -> Result<ExitCode, String> {
+    let reporter = Reporter::new();
+    let started = std::time::Instant::now();
+    match run::run(plan, cache, jobs, &reporter, cancel_flag()) {
+        Ok(report) => {
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).expect("reports serialize")
+                );
+            } else {
+                print_report(&report, Some(started.elapsed().as_secs_f64()));
+                println!(
+                    "\nresults: `volgrasp show {} STAGE` prints a stage's output; files under {}",
+                    plan.file.display(),
+                    cache.root().display()
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            let interrupted = matches!(e, RunError::Cancelled { .. });
+            let message = run_error(e);
+            if interrupted {
+                eprintln!("{message}");
+                return Ok(ExitCode::from(130));
+            }
+            Err(message)
+        }
+    }
+}
+
+fn run_error(e: RunError) -> String {
+    match &e {
+        RunError::Stage { report, .. } | RunError::Cancelled { report, .. } => {
+            let done: Vec<&str> = report
+                .stages
+                .iter()
+                .filter(|s| s.state == "executed" || s.state == "cached")
+                .map(|s| s.name.as_str())
+                .collect();
+            format!(
+                "error: {e}\n({} stages finished and stay cached: {})",
+                done.len(),
+                if done.is_empty() {
+                    "none".into()
+                } else {
+                    done.join(", ")
+                }
+            )
+        }
+        RunError::Cache(_) => format!("error: {e}"),
+    }
+}
+
+fn print_report(report: &Report, wall: Option<f64>) {
+    let width = report
+        .stages
+        .iter()
+        .map(|s| s.name.len())
+        .max()
+        .unwrap_or(5)
+        .max(5);
+    let kind_width = report
+        .stages
+        .iter()
+        .map(|s| s.kind.len())
+        .max()
+        .unwrap_or(4)
+        .max(4);
+    println!("{} / {}", report.pipeline, report.variant);
+    println!(
+        "  {:width$}  {:kind_width$}  {:8}  {:>8}  {:8}  reasons",
+        "stage", "kind", "state", "seconds", "key"
+    );
+    for s in &report.stages {
+        let key = s.key.as_deref().map_or("-", |k| &k[..8]);
+        println!(
+            "  {:width$}  {:kind_width$}  {:8}  {:>8.2}  {:8}  {}",
+            s.name,
+            s.kind,
+            s.state,
+            s.seconds,
+            key,
+            s.reasons.join("; ")
+        );
+    }
+    let executed = report
+        .stages
+        .iter()
+        .filter(|s| s.state == "executed")
+        .count();
+    let cached = report.stages.iter().filter(|s| s.state == "cached").count();
+    if let Some(wall) = wall {
+        println!("{executed} executed, {cached} cached, {wall:.2} s");
+    }
+    let summaries: Vec<_> = report
+        .stages
+        .iter()
+        .filter(|s| !s.summary.is_empty())
+        .collect();
+    if !summaries.is_empty() {
+        println!("\nsummary:");
+        for s in summaries {
+            for line in &s.summary {
+                println!("  {:width$}  {line}", s.name);
+            }
+        }
+    }
+}
+
+fn dag(plan: &Plan, format: DagFormat) -> String {
+    let mut out = String::new();
+    match format {
+        DagFormat::Text => {
+            for s in &plan.stages {
+                let inputs: Vec<String> = s
+                    .inputs
+                    .iter()
+                    .map(|(slot, from, output)| {
+                        format!("{slot} ← {}.{output}", plan.stages[*from].name)
+                    })
+                    .collect();
+                let inputs = if inputs.is_empty() {
+                    String::new()
+                } else {
+                    format!("  [{}]", inputs.join(", "))
+                };
+                out += &format!("{} ({}){inputs}\n", s.name, s.kind);
+            }
+        }
+        DagFormat::Dot => {
+            out += &format!(
+                "digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box];\n",
+                plan.pipeline
+            );
+            for s in &plan.stages {
+                out += &format!("  \"{}\" [label=\"{}\\n({})\"];\n", s.name, s.name, s.kind);
+            }
+            for s in &plan.stages {
+                for (slot, from, output) in &s.inputs {
+                    out += &format!(
+                        "  \"{}\" -> \"{}\" [label=\"{output} → {slot}\"];\n",
+                        plan.stages[*from].name, s.name
+                    );
+                }
+            }
+            out += "}\n";
+        }
+    }
+    out
+}
+
+fn output_table(
+    plan: &Plan,
+    cache: &Cache,
+    stage: &str,
+    output: Option<&str>,
+) -> Result<(RecordBatch, PathBuf, String), String> {
+    let Some(index) = plan.index_of(stage) else {
+        let names: Vec<&str> = plan.stages.iter().map(|s| s.name.as_str()).collect();
+        let hint = crate::diagnostic::nearest(stage, &names)
+            .map_or(format!("stages: {}", names.join(", ")), |n| {
+                format!("did you mean `{n}`?")
+            });
+        return Err(format!(
+            "error: no stage `{stage}` in this pipeline ({hint})"
+        ));
+    };
+    let manifest = run::fresh_manifest(plan, cache, stage).map_err(|e| format!("error: {e}"))?;
+    let name = output
+        .map(str::to_string)
+        .unwrap_or_else(|| plan.stages[index].stage.outputs()[0].name.to_string());
+    let artifact = manifest.outputs.get(&name).ok_or_else(|| {
+        format!(
+            "error: stage `{stage}` has no output `{name}` (it has: {})",
+            manifest
+                .outputs
+                .keys()
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    })?;
+    let table = cache
+        .read_artifact(&artifact.hash)
+        .map_err(|e| format!("error: {e}"))?;
+    Ok((table, cache.artifact_path(&artifact.hash), name))
+}
+
+/// One cell for people: binary columns as their size, long lists as their length and head.
+fn cell(array: &Arc<dyn Array>, row: usize) -> String {
+    use arrow_array::cast::AsArray;
+    use arrow_schema::DataType;
+    match array.data_type() {
+        DataType::Binary => format!("<{} bytes>", array.as_binary::<i32>().value(row).len()),
+        DataType::List(_) => {
+            let list = array.as_list::<i32>().value(row);
+            let head: Vec<String> = (0..list.len().min(3)).map(|i| cell(&list, i)).collect();
+            let more = if list.len() > 3 { ", …" } else { "" };
+            format!("[{} values: {}{more}]", list.len(), head.join(", "))
+        }
+        _ => arrow_cast::display::ArrayFormatter::try_new(array.as_ref(), &Default::default())
+            .map_or("?".into(), |f| f.value(row).to_string()),
+    }
+}
+
+fn preview(table: &RecordBatch, rows: usize) -> String {
+    let names: Vec<String> = table
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| f.name().clone())
+        .collect();
+    let shown = rows.min(table.num_rows());
+    let cells: Vec<Vec<String>> = (0..shown)
+        .map(|r| {
+            table
+                .columns()
+                .iter()
+                .map(|c| truncate(&cell(c, r), 40))
+                .collect()
+        })
+        .collect();
+    let widths: Vec<usize> = (0..names.len())
+        .map(|c| {
+            cells
+                .iter()
+                .map(|r| r[c].chars().count())
+                .chain([names[c].len()])
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    let line = |values: &[String]| {
+        values
+            .iter()
+            .zip(&widths)
+            .map(|(v, w)| format!("{v:w$}"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+            + "\n"
+    };
+    let mut out = format!("first {shown} rows:\n");
+    out += &line(&names);
+    for r in &cells {
+        out += &line(r);
+    }
+    out
+}
+
+fn truncate(s: &str, n: usize) -> String {
+    if s.chars().count() <= n {
+        s.to_string()
+    } else {
+        s.chars().take(n - 1).collect::<String>() + "…"
+    }
+}
+
+/// A cell as JSON: numbers, strings and booleans as themselves, lists in full, binary as
+/// its size.
+fn json_cell(array: &Arc<dyn Array>, row: usize) -> serde_json::Value {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::*;
+    use arrow_schema::DataType;
+    use serde_json::Value;
+    if array.is_null(row) {
+        return Value::Null;
+    }
+    match array.data_type() {
+        DataType::Utf8 => Value::from(array.as_string::<i32>().value(row)),
+        DataType::Boolean => Value::from(array.as_boolean().value(row)),
+        DataType::UInt32 => Value::from(array.as_primitive::<UInt32Type>().value(row)),
+        DataType::UInt64 => Value::from(array.as_primitive::<UInt64Type>().value(row)),
+        DataType::Int32 => Value::from(array.as_primitive::<Int32Type>().value(row)),
+        DataType::Int64 => Value::from(array.as_primitive::<Int64Type>().value(row)),
+        DataType::Float32 => Value::from(array.as_primitive::<Float32Type>().value(row) as f64),
+        DataType::Float64 => Value::from(array.as_primitive::<Float64Type>().value(row)),
+        DataType::Binary => {
+            serde_json::json!({ "bytes": array.as_binary::<i32>().value(row).len() })
+        }
+        DataType::List(_) => {
+            let list = array.as_list::<i32>().value(row);
+            Value::Array((0..list.len()).map(|i| json_cell(&list, i)).collect())
+        }
+        _ => Value::from(cell(array, row)),
+    }
+}
+
+fn to_json_rows(table: &RecordBatch) -> Vec<serde_json::Map<String, serde_json::Value>> {
+    let schema = table.schema();
+    (0..table.num_rows())
+        .map(|r| {
+            schema
+                .fields()
+                .iter()
+                .zip(table.columns())
+                .map(|(f, c)| (f.name().clone(), json_cell(c, r)))
+                .collect()
+        })
+        .collect()
+}
+
+fn to_csv(table: &RecordBatch) -> String {
+    let quote = |s: &str| {
+        if s.contains([',', '"', '\n']) {
+            format!("\"{}\"", s.replace('"', "\"\""))
+        } else {
+            s.to_string()
+        }
+    };
+    let mut out = table
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| quote(f.name()))
+        .collect::<Vec<_>>()
+        .join(",")
+        + "\n";
+    for r in 0..table.num_rows() {
+        let row: Vec<String> = table
+            .columns()
+            .iter()
+            .map(|c| match json_cell(c, r) {
+                serde_json::Value::String(s) => quote(&s),
+                v => quote(&v.to_string()),
+            })
+            .collect();
+        out += &(row.join(",") + "\n");
+    }
+    out
+}

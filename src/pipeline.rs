@@ -1,0 +1,713 @@
+//! Pipeline files: parsing with source positions, validation, and resolution of a variant
+//! into a [`Plan`] (stages in dependency order, params typed and defaults filled in).
+//!
+//! ```toml
+//! [pipeline]
+//! name = "quickstart"
+//! seed = 7
+//!
+//! [stage.scans]
+//! kind = "scans"
+//! in = { objects = "objects" }    # slot = "stage" or "stage.output"
+//! views = 8                       # every other key is a param of the kind
+//!
+//! [variant.one_view]
+//! "scans.views" = 1               # "stage.param" = value
+//! ```
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use petgraph::graph::DiGraph;
+use toml::de::{DeTable, DeValue};
+use volgrasp_api::DynStage;
+
+use crate::diagnostic::Diagnostic;
+use crate::registry::Registry;
+
+type Span = Range<usize>;
+
+/// One `in` entry: slot ← stage (and which of its outputs).
+#[derive(Debug, Clone)]
+pub struct InputDecl {
+    pub slot: String,
+    pub stage: String,
+    pub output: Option<String>,
+    pub span: Span,
+    pub slot_span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct Param {
+    pub value: toml::Value,
+    pub key_span: Span,
+    pub value_span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct StageDecl {
+    pub name: String,
+    pub name_span: Span,
+    pub kind: String,
+    pub kind_span: Span,
+    pub inputs: Vec<InputDecl>,
+    pub params: BTreeMap<String, Param>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Override {
+    pub stage: String,
+    pub param: String,
+    pub value: toml::Value,
+    pub key_span: Span,
+    pub value_span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct VariantDecl {
+    pub name: String,
+    pub name_span: Span,
+    pub overrides: Vec<Override>,
+}
+
+/// A parsed pipeline file, before validation against a registry.
+#[derive(Debug, Clone)]
+pub struct PipelineFile {
+    pub path: PathBuf,
+    pub text: String,
+    pub name: String,
+    pub seed: u64,
+    pub stages: Vec<StageDecl>,
+    pub variants: Vec<VariantDecl>,
+}
+
+/// A stage ready to run: its typed params (canonical JSON) and where its inputs come from.
+#[derive(Clone)]
+pub struct PlannedStage {
+    pub name: String,
+    pub kind: String,
+    pub params: serde_json::Value,
+    /// (slot, index of the producing stage in [`Plan::stages`], output name)
+    pub inputs: Vec<(String, usize, String)>,
+    pub stage: Arc<dyn DynStage>,
+}
+
+/// A pipeline with one variant applied, its stages in dependency order.
+#[derive(Clone)]
+pub struct Plan {
+    pub pipeline: String,
+    pub file: PathBuf,
+    pub variant: Option<String>,
+    pub seed: u64,
+    pub base_dir: PathBuf,
+    pub stages: Vec<PlannedStage>,
+}
+
+impl Plan {
+    pub fn variant_label(&self) -> &str {
+        self.variant.as_deref().unwrap_or("base")
+    }
+
+    pub fn index_of(&self, stage: &str) -> Option<usize> {
+        self.stages.iter().position(|s| s.name == stage)
+    }
+}
+
+/// Errors from loading or validating a pipeline; all of them, not just the first.
+#[derive(Debug)]
+pub struct Errors(pub Vec<Diagnostic>);
+
+impl std::fmt::Display for Errors {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for (i, d) in self.0.iter().enumerate() {
+            if i > 0 {
+                writeln!(f)?;
+            }
+            writeln!(f, "{d}")?;
+        }
+        if self.0.len() > 1 {
+            write!(f, "{} errors", self.0.len())?;
+        }
+        Ok(())
+    }
+}
+
+fn spans_of(table: &DeTable, key: &str) -> Option<(Span, Span)> {
+    table
+        .iter()
+        .find(|(k, _)| k.get_ref().as_ref() == key)
+        .map(|(k, v)| (k.span(), v.span()))
+}
+
+fn subtable<'a, 'i>(table: &'a DeTable<'i>, key: &str) -> Option<&'a DeTable<'i>> {
+    table
+        .iter()
+        .find(|(k, _)| k.get_ref().as_ref() == key)
+        .and_then(|(_, v)| match v.get_ref() {
+            DeValue::Table(t) => Some(t),
+            _ => None,
+        })
+}
+
+fn type_name(v: &toml::Value) -> &'static str {
+    match v {
+        toml::Value::String(_) => "a string",
+        toml::Value::Integer(_) => "an integer",
+        toml::Value::Float(_) => "a float",
+        toml::Value::Boolean(_) => "a boolean",
+        toml::Value::Datetime(_) => "a date",
+        toml::Value::Array(_) => "an array",
+        toml::Value::Table(_) => "a table",
+    }
+}
+
+/// Converts a TOML value to the JSON that typed params deserialize from.
+pub fn to_json(v: &toml::Value) -> serde_json::Value {
+    match v {
+        toml::Value::String(s) => serde_json::Value::String(s.clone()),
+        toml::Value::Integer(i) => serde_json::Value::from(*i),
+        toml::Value::Float(f) => serde_json::Number::from_f64(*f)
+            .map_or(serde_json::Value::Null, serde_json::Value::Number),
+        toml::Value::Boolean(b) => serde_json::Value::Bool(*b),
+        toml::Value::Datetime(d) => serde_json::Value::String(d.to_string()),
+        toml::Value::Array(a) => serde_json::Value::Array(a.iter().map(to_json).collect()),
+        toml::Value::Table(t) => {
+            serde_json::Value::Object(t.iter().map(|(k, v)| (k.clone(), to_json(v))).collect())
+        }
+    }
+}
+
+impl PipelineFile {
+    pub fn load(path: &Path) -> Result<Self, Errors> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            Errors(vec![Diagnostic {
+                message: format!("cannot read pipeline file: {e}"),
+                file: path.display().to_string(),
+                line: 0,
+                column: 0,
+                source_line: String::new(),
+                width: 0,
+                help: Some(
+                    "give the path of a pipeline .toml file, e.g. pipelines/quickstart.toml".into(),
+                ),
+            }])
+        })?;
+        Self::parse(path, text)
+    }
+
+    pub fn parse(path: &Path, text: String) -> Result<Self, Errors> {
+        let mut errors = Vec::new();
+        let diag = |span: Span, message: String| Diagnostic::at(path, &text, span, message);
+        let doc = match DeTable::parse(&text) {
+            Ok(doc) => doc,
+            Err(e) => {
+                let span = e.span().unwrap_or(0..0);
+                let message = format!("invalid TOML: {}", e.message().trim());
+                return Err(Errors(vec![diag(span, message)]));
+            }
+        };
+        let values: toml::Table = toml::from_str(&text).map_err(|e| {
+            Errors(vec![diag(
+                e.span().unwrap_or(0..0),
+                e.message().to_string(),
+            )])
+        })?;
+        let doc = doc.get_ref();
+
+        for (key, _) in doc.iter() {
+            let k = key.get_ref().as_ref();
+            if !["pipeline", "stage", "variant"].contains(&k) {
+                errors.push(
+                    diag(key.span(), format!("unknown section `{k}`"))
+                        .suggest(k, ["pipeline", "stage", "variant"]),
+                );
+            }
+        }
+
+        let mut name = path
+            .file_stem()
+            .map_or("pipeline".into(), |s| s.to_string_lossy().into_owned());
+        let mut seed = 0u64;
+        if let (Some(table), Some(toml::Value::Table(values))) =
+            (subtable(doc, "pipeline"), values.get("pipeline"))
+        {
+            for (key, value) in values {
+                let (kspan, vspan) = spans_of(table, key).unwrap_or_default();
+                match (key.as_str(), value) {
+                    ("name", toml::Value::String(s)) if valid_name(s) => name = s.clone(),
+                    ("name", toml::Value::String(s)) => errors.push(diag(
+                        vspan,
+                        format!("pipeline name `{s}` must be letters, digits, `_` or `-`"),
+                    )),
+                    ("seed", toml::Value::Integer(i)) if *i >= 0 => seed = *i as u64,
+                    ("seed", v) => errors.push(diag(
+                        vspan,
+                        format!("seed must be a non-negative integer, not {}", type_name(v)),
+                    )),
+                    ("name", v) => errors.push(diag(
+                        vspan,
+                        format!("pipeline name must be a string, not {}", type_name(v)),
+                    )),
+                    ("description", toml::Value::String(_)) => {}
+                    (k, _) => errors.push(
+                        diag(kspan, format!("unknown key `{k}` in [pipeline]"))
+                            .suggest(k, ["name", "seed", "description"]),
+                    ),
+                }
+            }
+        }
+
+        let mut stages = Vec::new();
+        if let (Some(table), Some(values)) = (subtable(doc, "stage"), values.get("stage")) {
+            let toml::Value::Table(values) = values else {
+                unreachable!("[stage] parsed as a table")
+            };
+            for (stage_name, value) in values {
+                let (name_span, _) = spans_of(table, stage_name).unwrap_or_default();
+                let (Some(st), toml::Value::Table(fields)) = (subtable(table, stage_name), value)
+                else {
+                    errors.push(diag(name_span, format!("`stage.{stage_name}` must be a table: write [stage.{stage_name}] and its keys below it")));
+                    continue;
+                };
+                if !valid_name(stage_name) {
+                    errors.push(diag(name_span.clone(), format!("stage name `{stage_name}` must be letters, digits, `_` or `-` (no dots)")));
+                }
+                let mut decl = StageDecl {
+                    name: stage_name.clone(),
+                    name_span: name_span.clone(),
+                    kind: String::new(),
+                    kind_span: name_span.clone(),
+                    inputs: Vec::new(),
+                    params: BTreeMap::new(),
+                };
+                for (key, value) in fields {
+                    let (kspan, vspan) = spans_of(st, key).unwrap_or_default();
+                    match key.as_str() {
+                        "kind" => match value {
+                            toml::Value::String(s) => {
+                                decl.kind = s.clone();
+                                decl.kind_span = vspan;
+                            }
+                            v => errors.push(diag(vspan, format!("`kind` must be a string naming a stage kind, not {}", type_name(v)))),
+                        },
+                        "in" => match (value, subtable(st, "in")) {
+                            (toml::Value::Table(inputs), Some(in_table)) => {
+                                for (slot, reference) in inputs {
+                                    let (slot_span, ref_span) = spans_of(in_table, slot).unwrap_or_default();
+                                    match reference {
+                                        toml::Value::String(r) => {
+                                            let (stage, output) = match r.split_once('.') {
+                                                Some((s, o)) => (s.to_string(), Some(o.to_string())),
+                                                None => (r.clone(), None),
+                                            };
+                                            decl.inputs.push(InputDecl { slot: slot.clone(), stage, output, span: ref_span, slot_span });
+                                        }
+                                        v => errors.push(diag(ref_span, format!("input `{slot}` must name a stage as \"stage\" or \"stage.output\", not {}", type_name(v)))),
+                                    }
+                                }
+                            }
+                            (v, _) => errors.push(diag(vspan, format!("`in` must be a table such as {{ objects = \"objects\" }}, not {}", type_name(v)))),
+                        },
+                        _ => {
+                            decl.params.insert(key.clone(), Param { value: value.clone(), key_span: kspan, value_span: vspan });
+                        }
+                    }
+                }
+                if decl.kind.is_empty()
+                    && !errors
+                        .iter()
+                        .any(|e: &Diagnostic| e.message.contains("`kind` must be"))
+                {
+                    errors.push(
+                        diag(name_span, format!("stage `{stage_name}` has no `kind`"))
+                            .help("add a line such as kind = \"scans\" (see `volgrasp kinds`)"),
+                    );
+                }
+                stages.push(decl);
+            }
+        } else if values.get("stage").is_some() {
+            errors.push(diag(
+                0..0,
+                "`stage` must hold tables: write [stage.NAME] sections".into(),
+            ));
+        }
+
+        let mut variants = Vec::new();
+        if let (Some(table), Some(toml::Value::Table(values))) =
+            (subtable(doc, "variant"), values.get("variant"))
+        {
+            for (variant_name, value) in values {
+                let (name_span, _) = spans_of(table, variant_name).unwrap_or_default();
+                let (Some(vt), toml::Value::Table(entries)) =
+                    (subtable(table, variant_name), value)
+                else {
+                    errors.push(diag(
+                        name_span,
+                        format!(
+                            "`variant.{variant_name}` must be a table of \"stage.param\" = value"
+                        ),
+                    ));
+                    continue;
+                };
+                let mut overrides = Vec::new();
+                for (key, value) in entries {
+                    let (key_span, value_span) = spans_of(vt, key).unwrap_or_default();
+                    match (key.split_once('.'), value) {
+                        (Some((stage, param)), _) => overrides.push(Override {
+                            stage: stage.into(),
+                            param: param.into(),
+                            value: value.clone(),
+                            key_span,
+                            value_span,
+                        }),
+                        // Unquoted dotted keys (scans.views = 1) arrive as a nested table.
+                        (None, toml::Value::Table(params)) => {
+                            let inner = subtable(vt, key);
+                            for (param, value) in params {
+                                let (k, v) = inner.and_then(|t| spans_of(t, param)).unwrap_or((key_span.clone(), value_span.clone()));
+                                overrides.push(Override { stage: key.clone(), param: param.clone(), value: value.clone(), key_span: k, value_span: v });
+                            }
+                        }
+                        (None, _) => errors.push(
+                            diag(key_span, format!("variant key `{key}` must be \"stage.param\""))
+                                .help(format!("write \"STAGE.{key}\" = ..., naming the stage whose param it overrides")),
+                        ),
+                    }
+                }
+                variants.push(VariantDecl {
+                    name: variant_name.clone(),
+                    name_span,
+                    overrides,
+                });
+            }
+        }
+
+        if errors.is_empty() {
+            Ok(PipelineFile {
+                path: path.to_path_buf(),
+                text,
+                name,
+                seed,
+                stages,
+                variants,
+            })
+        } else {
+            Err(Errors(errors))
+        }
+    }
+
+    fn diag(&self, span: Span, message: impl Into<String>) -> Diagnostic {
+        Diagnostic::at(&self.path, &self.text, span, message)
+    }
+
+    pub fn variant_names(&self) -> Vec<&str> {
+        self.variants.iter().map(|v| v.name.as_str()).collect()
+    }
+
+    /// Checks the whole file (every variant included) against `registry`.
+    pub fn check(&self, registry: &Registry) -> Result<(), Errors> {
+        let mut errors = match self.plan(registry, None) {
+            Ok(_) => Vec::new(),
+            Err(e) => e.0,
+        };
+        if errors.is_empty() {
+            for v in &self.variants {
+                if let Err(e) = self.plan(registry, Some(&v.name)) {
+                    errors.extend(e.0);
+                }
+            }
+        }
+        if errors.is_empty() {
+            Ok(())
+        } else {
+            Err(Errors(errors))
+        }
+    }
+
+    /// Resolves the base pipeline or one variant into a runnable plan.
+    pub fn plan(&self, registry: &Registry, variant: Option<&str>) -> Result<Plan, Errors> {
+        let mut errors = Vec::new();
+        let overrides: Vec<&Override> = match variant {
+            None => Vec::new(),
+            Some(name) => match self.variants.iter().find(|v| v.name == name) {
+                Some(v) => v.overrides.iter().collect(),
+                None => {
+                    let names = self.variant_names();
+                    let mut d = Diagnostic::at(
+                        &self.path,
+                        &self.text,
+                        0..0,
+                        format!("no variant `{name}` in this pipeline"),
+                    );
+                    d = if names.is_empty() {
+                        d.help("this file has no [variant.NAME] sections")
+                    } else {
+                        d.suggest(name, names)
+                    };
+                    return Err(Errors(vec![d]));
+                }
+            },
+        };
+        let stage_names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
+
+        for o in &overrides {
+            if !stage_names.contains(&o.stage.as_str()) {
+                errors.push(
+                    self.diag(
+                        o.key_span.clone(),
+                        format!(
+                            "variant overrides `{}.{}`, but there is no stage `{}`",
+                            o.stage, o.param, o.stage
+                        ),
+                    )
+                    .suggest(&o.stage, stage_names.iter().copied()),
+                );
+            }
+        }
+
+        let mut planned = Vec::new();
+        for decl in &self.stages {
+            let Some(kind) = registry.get(&decl.kind) else {
+                if !decl.kind.is_empty() {
+                    errors.push(
+                        self.diag(
+                            decl.kind_span.clone(),
+                            format!("unknown stage kind `{}`", decl.kind),
+                        )
+                        .suggest(&decl.kind, registry.names()),
+                    );
+                }
+                continue;
+            };
+            let defaults = kind.default_params();
+            let known: Vec<&str> = defaults
+                .as_object()
+                .map(|m| m.keys().map(String::as_str).collect())
+                .unwrap_or_default();
+            // Params as written, then the variant's overrides, remembering where each came from.
+            let mut raw = serde_json::Map::new();
+            let mut origin: BTreeMap<String, Span> = BTreeMap::new();
+            for (key, p) in &decl.params {
+                if known.contains(&key.as_str()) {
+                    raw.insert(key.clone(), to_json(&p.value));
+                    origin.insert(key.clone(), p.value_span.clone());
+                } else {
+                    errors.push(
+                        self.diag(
+                            p.key_span.clone(),
+                            format!(
+                                "unknown param `{key}` for stage `{}` (kind `{}`)",
+                                decl.name, decl.kind
+                            ),
+                        )
+                        .suggest(key, known.iter().copied()),
+                    );
+                }
+            }
+            for o in overrides.iter().filter(|o| o.stage == decl.name) {
+                if o.param == "kind" || o.param == "in" {
+                    errors.push(
+                        self.diag(
+                            o.key_span.clone(),
+                            format!("a variant can override params, not `{}`", o.param),
+                        )
+                        .help("write a second stage instead, or a second pipeline file"),
+                    );
+                } else if known.contains(&o.param.as_str()) {
+                    raw.insert(o.param.clone(), to_json(&o.value));
+                    origin.insert(o.param.clone(), o.value_span.clone());
+                } else {
+                    errors.push(
+                        self.diag(
+                            o.key_span.clone(),
+                            format!(
+                                "variant overrides `{}.{}`, but kind `{}` has no param `{}`",
+                                o.stage, o.param, decl.kind, o.param
+                            ),
+                        )
+                        .suggest(&o.param, known.iter().copied()),
+                    );
+                }
+            }
+            let params = match kind.resolve_params(serde_json::Value::Object(raw)) {
+                Ok(p) => p,
+                Err(e) => {
+                    let top = e.path.split(['.', '[']).next().unwrap_or("");
+                    let span = origin.get(top).cloned().unwrap_or(decl.name_span.clone());
+                    let at = if top.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" `{}`", e.path)
+                    };
+                    let default = defaults.get(top).map(|d| format!("the default is {d}"));
+                    let mut d = self.diag(
+                        span,
+                        format!("invalid param{at} for stage `{}`: {}", decl.name, e.message),
+                    );
+                    if let Some(default) = default {
+                        d = d.help(default);
+                    }
+                    errors.push(d);
+                    continue;
+                }
+            };
+
+            let slots: Vec<&str> = kind.inputs().iter().map(|s| s.name).collect();
+            for slot in &slots {
+                if !decl.inputs.iter().any(|i| i.slot == *slot) {
+                    errors.push(
+                        self.diag(
+                            decl.name_span.clone(),
+                            format!(
+                                "stage `{}` (kind `{}`) needs input `{slot}`",
+                                decl.name, decl.kind
+                            ),
+                        )
+                        .help(format!(
+                            "add in = {{ {slot} = \"STAGE\" }} to [stage.{}]",
+                            decl.name
+                        )),
+                    );
+                }
+            }
+            let mut inputs = Vec::new();
+            for input in &decl.inputs {
+                if !slots.contains(&input.slot.as_str()) {
+                    let d = self.diag(
+                        input.slot_span.clone(),
+                        format!("kind `{}` has no input `{}`", decl.kind, input.slot),
+                    );
+                    errors.push(if slots.is_empty() {
+                        d.help(format!("kind `{}` takes no inputs", decl.kind))
+                    } else {
+                        d.suggest(&input.slot, slots.iter().copied())
+                    });
+                    continue;
+                }
+                let Some(from) = self.stages.iter().position(|s| s.name == input.stage) else {
+                    errors.push(
+                        self.diag(
+                            input.span.clone(),
+                            format!(
+                                "input `{}` names stage `{}`, which does not exist",
+                                input.slot, input.stage
+                            ),
+                        )
+                        .suggest(&input.stage, stage_names.iter().copied()),
+                    );
+                    continue;
+                };
+                let producer = &self.stages[from];
+                let outputs: Vec<&str> = registry
+                    .get(&producer.kind)
+                    .map(|k| k.outputs().iter().map(|s| s.name).collect())
+                    .unwrap_or_default();
+                let output = match &input.output {
+                    Some(o) if outputs.contains(&o.as_str()) => o.clone(),
+                    Some(o) => {
+                        errors.push(
+                            self.diag(
+                                input.span.clone(),
+                                format!("stage `{}` has no output `{o}`", producer.name),
+                            )
+                            .suggest(o, outputs.iter().copied()),
+                        );
+                        continue;
+                    }
+                    None => match outputs.first() {
+                        Some(o) => o.to_string(),
+                        None => continue, // its kind is unknown: reported above
+                    },
+                };
+                inputs.push((input.slot.clone(), from, output));
+            }
+            planned.push((
+                decl,
+                PlannedStage {
+                    name: decl.name.clone(),
+                    kind: decl.kind.clone(),
+                    params,
+                    inputs,
+                    stage: kind.clone(),
+                },
+            ));
+        }
+        if !errors.is_empty() {
+            return Err(Errors(errors));
+        }
+
+        // Dependency order; a cycle is named stage by stage.
+        let mut graph = DiGraph::<usize, ()>::new();
+        let nodes: Vec<_> = (0..self.stages.len()).map(|i| graph.add_node(i)).collect();
+        for (i, (_, p)) in planned.iter().enumerate() {
+            for (_, from, _) in &p.inputs {
+                graph.add_edge(nodes[*from], nodes[i], ());
+            }
+        }
+        let order = match petgraph::algo::toposort(&graph, None) {
+            Ok(order) => order,
+            Err(_) => {
+                let mut cycles = petgraph::algo::tarjan_scc(&graph);
+                cycles.retain(|c| c.len() > 1 || graph.contains_edge(c[0], c[0]));
+                let diags = cycles
+                    .into_iter()
+                    .map(|mut cycle| {
+                        cycle.sort();
+                        let names: Vec<&str> = cycle.iter().map(|n| self.stages[graph[*n]].name.as_str()).collect();
+                        let first = &self.stages[graph[cycle[0]]];
+                        let span = first.inputs.iter().find(|i| names.contains(&i.stage.as_str())).map_or(first.name_span.clone(), |i| i.span.clone());
+                        let mut path = names.clone();
+                        path.push(names[0]);
+                        self.diag(span, format!("stages form a cycle: {}", path.join(" → "))).help("a stage cannot depend on its own output; remove one of these inputs")
+                    })
+                    .collect();
+                return Err(Errors(diags));
+            }
+        };
+        // Re-index inputs to positions in the ordered list.
+        let position: Vec<usize> = {
+            let mut p = vec![0; order.len()];
+            for (k, n) in order.iter().enumerate() {
+                p[graph[*n]] = k;
+            }
+            p
+        };
+        let mut stages: Vec<Option<PlannedStage>> =
+            planned.into_iter().map(|(_, p)| Some(p)).collect();
+        let ordered = order
+            .iter()
+            .map(|n| {
+                let mut s = stages[graph[*n]].take().expect("each stage once");
+                for input in &mut s.inputs {
+                    input.1 = position[input.1];
+                }
+                s
+            })
+            .collect();
+        let base_dir = self
+            .path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
+        Ok(Plan {
+            pipeline: self.name.clone(),
+            file: self.path.clone(),
+            variant: variant.map(str::to_string),
+            seed: self.seed,
+            base_dir: if base_dir.as_os_str().is_empty() {
+                PathBuf::from(".")
+            } else {
+                base_dir
+            },
+            stages: ordered,
+        })
+    }
+}
+
+fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}

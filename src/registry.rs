@@ -1,0 +1,46 @@
+//! The one place where the engine learns which stage kinds exist.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use volgrasp_api::{DynStage, Stage};
+
+/// Stage kinds by name. [`Registry::builtin`] has every kind volgrasp ships; add your own
+/// with [`Registry::with`] (see `examples/custom_stage.rs`).
+#[derive(Clone, Default)]
+pub struct Registry {
+    kinds: BTreeMap<&'static str, Arc<dyn DynStage>>,
+}
+
+impl Registry {
+    pub fn empty() -> Self {
+        Self::default()
+    }
+
+    pub fn builtin() -> Self {
+        Registry::empty()
+            .with(volgrasp_objects::Objects)
+            .with(volgrasp_scans::Scans)
+            .with(volgrasp_voxels::Voxels)
+            .with(volgrasp_voxels::Partials)
+            .with(volgrasp_dataset::Split)
+    }
+
+    /// Adds a stage kind; a kind of the same name is replaced.
+    pub fn with<S: Stage>(mut self, stage: S) -> Self {
+        self.kinds.insert(S::KIND, Arc::new(stage));
+        self
+    }
+
+    pub fn get(&self, kind: &str) -> Option<&Arc<dyn DynStage>> {
+        self.kinds.get(kind)
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &'static str> + '_ {
+        self.kinds.keys().copied()
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = &Arc<dyn DynStage>> {
+        self.kinds.values()
+    }
+}

@@ -1,0 +1,579 @@
+//! Running a plan: cache keys, the scheduler (independent stages in parallel, fresh ones
+//! skipped), verification of inputs on read, and `status` (what would run, and why).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::Instant;
+
+use serde::Serialize;
+use volgrasp_api::{Context, Inputs, StageError};
+
+use crate::cache::{Cache, CacheError, InputRef, Manifest, RunRecord};
+use crate::pipeline::{Plan, PlannedStage};
+use crate::progress::Reporter;
+
+/// Everything a stage's cache key is made of.
+#[derive(Debug, Clone, Serialize)]
+pub struct KeyParts {
+    pub kind: String,
+    pub version: u32,
+    pub params: serde_json::Value,
+    pub seed: u64,
+    /// slot → content hash of the table it receives
+    pub inputs: BTreeMap<String, String>,
+    pub external: Option<String>,
+}
+
+impl KeyParts {
+    pub fn key(&self) -> String {
+        let canonical = serde_json::to_vec(self).expect("key parts serialize");
+        blake3::hash(&canonical).to_hex().to_string()
+    }
+
+    /// Why a stage with these parts differs from `old` (its last recorded execution).
+    pub fn changes_since(&self, old: &Manifest) -> Vec<String> {
+        let mut reasons = Vec::new();
+        if old.kind != self.kind {
+            reasons.push(format!(
+                "kind changed from `{}` to `{}`",
+                old.kind, self.kind
+            ));
+        } else if old.version != self.version {
+            reasons.push(format!(
+                "code version of `{}` changed from {} to {}",
+                self.kind, old.version, self.version
+            ));
+        }
+        if old.seed != self.seed {
+            reasons.push(format!("seed changed from {} to {}", old.seed, self.seed));
+        }
+        reasons.extend(param_changes(&old.params, &self.params));
+        for (slot, hash) in &self.inputs {
+            match old.inputs.get(slot) {
+                Some(o) if &o.hash == hash => {}
+                Some(o) => reasons.push(format!(
+                    "input `{slot}` changed (content {} → {})",
+                    &o.hash[..8],
+                    &hash[..8]
+                )),
+                None => reasons.push(format!("input `{slot}` is new")),
+            }
+        }
+        if old.external != self.external {
+            reasons.push("external files changed".into());
+        }
+        reasons
+    }
+}
+
+fn param_changes(old: &serde_json::Value, new: &serde_json::Value) -> Vec<String> {
+    let (Some(old), Some(new)) = (old.as_object(), new.as_object()) else {
+        return Vec::new();
+    };
+    let mut changes = Vec::new();
+    for (k, v) in new {
+        match old.get(k) {
+            Some(o) if o == v => {}
+            Some(o) => changes.push(format!("param `{k}` changed from {o} to {v}")),
+            None => changes.push(format!("param `{k}` is new ({v})")),
+        }
+    }
+    for k in old.keys().filter(|k| !new.contains_key(*k)) {
+        changes.push(format!("param `{k}` was removed"));
+    }
+    changes
+}
+
+/// blake3 over the paths (relative to the pipeline folder) and contents of the files a
+/// stage declares it reads.
+pub fn external_hash(plan: &Plan, stage: &PlannedStage) -> Result<Option<String>, String> {
+    let files: Vec<PathBuf> = stage
+        .stage
+        .external_files(&stage.params, &plan.base_dir)
+        .map_err(|e| e.to_string())?;
+    if files.is_empty() {
+        return Ok(None);
+    }
+    let mut hasher = blake3::Hasher::new();
+    for f in &files {
+        let name = f
+            .strip_prefix(&plan.base_dir)
+            .unwrap_or(f)
+            .to_string_lossy()
+            .into_owned();
+        let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+        hasher.update(&(name.len() as u64).to_le_bytes());
+        hasher.update(name.as_bytes());
+        hasher.update(&(bytes.len() as u64).to_le_bytes());
+        hasher.update(&bytes);
+    }
+    Ok(Some(hasher.finalize().to_hex().to_string()))
+}
+
+/// One stage's line in a run or status report (the `--json` shape).
+#[derive(Debug, Clone, Serialize)]
+pub struct StageReport {
+    pub name: String,
+    pub kind: String,
+    pub key: Option<String>,
+    /// "executed" or "cached" after a run; "fresh" or "stale" from status; "failed" or
+    /// "skipped" when a run stopped.
+    pub state: String,
+    pub reasons: Vec<String>,
+    pub seconds: f64,
+    #[serde(skip)]
+    pub summary: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub pipeline: String,
+    pub variant: String,
+    pub stages: Vec<StageReport>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("stage `{stage}` failed: {message}")]
+    Stage {
+        stage: String,
+        message: String,
+        report: Report,
+    },
+    #[error("interrupted: {finished} finished stages are cached; run again to resume")]
+    Cancelled { finished: usize, report: Report },
+    #[error(transparent)]
+    Cache(#[from] CacheError),
+}
+
+enum Outcome {
+    Done(Box<Manifest>, StageReport),
+    CorruptInput { upstream: usize, message: String },
+    Failed(String),
+    Cancelled,
+}
+
+fn key_parts(
+    plan: &Plan,
+    stage: &PlannedStage,
+    upstream: &[Option<Manifest>],
+) -> Result<Option<(KeyParts, BTreeMap<String, InputRef>)>, String> {
+    let mut inputs = BTreeMap::new();
+    let mut refs = BTreeMap::new();
+    for (slot, from, output) in &stage.inputs {
+        let Some(m) = &upstream[*from] else {
+            return Ok(None);
+        };
+        let Some(a) = m.outputs.get(output) else {
+            return Err(format!(
+                "stage `{}` recorded no output `{output}`",
+                plan.stages[*from].name
+            ));
+        };
+        inputs.insert(slot.clone(), a.hash.clone());
+        refs.insert(
+            slot.clone(),
+            InputRef {
+                stage: plan.stages[*from].name.clone(),
+                output: output.clone(),
+                hash: a.hash.clone(),
+            },
+        );
+    }
+    let parts = KeyParts {
+        kind: stage.kind.clone(),
+        version: stage.stage.version(),
+        params: stage.params.clone(),
+        seed: plan.seed,
+        inputs,
+        external: external_hash(plan, stage)?,
+    };
+    Ok(Some((parts, refs)))
+}
+
+/// Why the stage must run, compared with the last recorded run of this variant.
+fn reasons(
+    cache: &Cache,
+    previous: Option<&RunRecord>,
+    name: &str,
+    parts: &KeyParts,
+    key: &str,
+) -> Vec<String> {
+    let Some(old_key) = previous.and_then(|r| {
+        r.stages
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, k)| k.clone())
+    }) else {
+        return vec!["never run in this pipeline variant".into()];
+    };
+    if old_key == key {
+        return vec!["outputs are missing from the cache or corrupt".into()];
+    }
+    match cache.manifest(&old_key) {
+        Some(old) => {
+            let r = parts.changes_since(&old);
+            if r.is_empty() {
+                vec!["cache key changed".into()]
+            } else {
+                r
+            }
+        }
+        None => vec!["its last run's record was removed from the cache".into()],
+    }
+}
+
+fn execute(
+    plan: &Plan,
+    index: usize,
+    upstream: &[Option<Manifest>],
+    cache: &Cache,
+    previous: Option<&RunRecord>,
+    reporter: &Reporter,
+    cancel: &AtomicBool,
+) -> Outcome {
+    let stage = &plan.stages[index];
+    let (parts, refs) = match key_parts(plan, stage, upstream) {
+        Ok(Some(p)) => p,
+        Ok(None) => unreachable!("a stage starts only after its inputs"),
+        Err(e) => return Outcome::Failed(e),
+    };
+    let key = parts.key();
+    let report =
+        |state: &str, manifest: &Manifest, reasons: Vec<String>, seconds: f64| StageReport {
+            name: stage.name.clone(),
+            kind: stage.kind.clone(),
+            key: Some(key.clone()),
+            state: state.into(),
+            reasons,
+            seconds,
+            summary: manifest.summary.clone(),
+        };
+    let cached = |m: Manifest| {
+        let r = report("cached", &m, Vec::new(), m.seconds);
+        Outcome::Done(Box::new(m), r)
+    };
+    if let Some(m) = cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
+        return cached(m);
+    }
+    let why = reasons(cache, previous, &stage.name, &parts, &key);
+    let _lock = match cache.lock_stage(&key) {
+        Ok((lock, waited)) => {
+            if waited {
+                reporter.line(&format!(
+                    "[{}] waited for another run computing the same stage",
+                    stage.name
+                ));
+            }
+            lock
+        }
+        Err(e) => return Outcome::Failed(e.to_string()),
+    };
+    if let Some(m) = cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
+        return cached(m);
+    }
+
+    let mut inputs = Inputs::new();
+    for (slot, from, output) in &stage.inputs {
+        let hash = &refs[slot].hash;
+        match cache.read_artifact(hash) {
+            Ok(table) => inputs.insert(slot, table),
+            Err(e @ (CacheError::Corrupt { .. } | CacheError::Missing { .. })) => {
+                cache.quarantine(hash);
+                if let Some(m) = &upstream[*from] {
+                    cache.remove_manifest(&m.key);
+                }
+                return Outcome::CorruptInput {
+                    upstream: *from,
+                    message: format!(
+                        "{e} (output `{output}` of stage `{}`); recomputing it",
+                        plan.stages[*from].name
+                    ),
+                };
+            }
+            Err(e) => return Outcome::Failed(e.to_string()),
+        }
+    }
+
+    reporter.line(&format!(
+        "[{}] running ({}): {}",
+        stage.name,
+        &key[..8],
+        why.join("; ")
+    ));
+    let started = Instant::now();
+    let sink = reporter.stage(&stage.name);
+    let ctx = Context::new(plan.seed, &plan.base_dir, &sink, cancel);
+    let outputs = match stage.stage.run(&stage.params, &inputs, &ctx) {
+        Ok(o) => o,
+        Err(StageError::Cancelled) => return Outcome::Cancelled,
+        Err(StageError::Failed(message)) => return Outcome::Failed(message),
+    };
+    drop(sink);
+    let seconds = started.elapsed().as_secs_f64();
+    let declared: Vec<&str> = stage.stage.outputs().iter().map(|s| s.name).collect();
+    for name in outputs.tables.keys() {
+        if !declared.contains(&name.as_str()) {
+            return Outcome::Failed(format!(
+                "produced output `{name}`, which kind `{}` does not declare",
+                stage.kind
+            ));
+        }
+    }
+    let mut artifacts = BTreeMap::new();
+    for name in declared {
+        let Some(table) = outputs.tables.get(name) else {
+            return Outcome::Failed(format!("did not produce its declared output `{name}`"));
+        };
+        match cache.write_artifact(table) {
+            Ok(a) => artifacts.insert(name.to_string(), a),
+            Err(e) => return Outcome::Failed(e.to_string()),
+        };
+    }
+    let manifest = Manifest {
+        key: key.clone(),
+        kind: stage.kind.clone(),
+        version: parts.version,
+        stage: stage.name.clone(),
+        params: parts.params.clone(),
+        seed: parts.seed,
+        inputs: refs,
+        external: parts.external.clone(),
+        outputs: artifacts,
+        summary: outputs.summary.clone(),
+        seconds,
+    };
+    if let Err(e) = cache.write_manifest(&manifest) {
+        return Outcome::Failed(e.to_string());
+    }
+    reporter.line(&format!("[{}] done in {seconds:.2} s", stage.name));
+    let r = report("executed", &manifest, why, seconds);
+    Outcome::Done(Box::new(manifest), r)
+}
+
+/// Runs `plan` on `cache` with up to `jobs` stages at once. Stages whose key is in the
+/// cache are not run; a corrupt or missing input is set aside and its producer rerun.
+pub fn run(
+    plan: &Plan,
+    cache: &Cache,
+    jobs: usize,
+    reporter: &Reporter,
+    cancel: &AtomicBool,
+) -> Result<Report, RunError> {
+    let _shared = cache.lock_shared()?;
+    let previous = cache.read_run(&plan.pipeline, plan.variant_label());
+    let n = plan.stages.len();
+    #[derive(Clone, PartialEq)]
+    enum Status {
+        Pending,
+        Running,
+        Done,
+        Failed,
+    }
+    let mut status = vec![Status::Pending; n];
+    let mut manifests: Vec<Option<Manifest>> = vec![None; n];
+    let mut reports: Vec<Option<StageReport>> = vec![None; n];
+    let mut retries = vec![0; n];
+    let mut failure: Option<(String, String)> = None;
+    let mut cancelled = false;
+
+    std::thread::scope(|scope| {
+        let (tx, rx) = mpsc::channel::<(usize, Outcome)>();
+        let mut running = 0;
+        loop {
+            if cancel.load(Ordering::Relaxed) {
+                cancelled = true;
+            }
+            if failure.is_none() && !cancelled {
+                for i in 0..n {
+                    if running >= jobs.max(1) {
+                        break;
+                    }
+                    let ready = status[i] == Status::Pending
+                        && plan.stages[i]
+                            .inputs
+                            .iter()
+                            .all(|(_, from, _)| status[*from] == Status::Done);
+                    if ready {
+                        status[i] = Status::Running;
+                        running += 1;
+                        let upstream = manifests.clone();
+                        let (tx, previous) = (tx.clone(), previous.as_ref());
+                        scope.spawn(move || {
+                            let outcome =
+                                execute(plan, i, &upstream, cache, previous, reporter, cancel);
+                            let _ = tx.send((i, outcome));
+                        });
+                    }
+                }
+            }
+            if running == 0 {
+                break;
+            }
+            let (i, outcome) = rx.recv().expect("workers report before exiting");
+            running -= 1;
+            match outcome {
+                Outcome::Done(m, r) => {
+                    manifests[i] = Some(*m);
+                    reports[i] = Some(r);
+                    status[i] = Status::Done;
+                }
+                Outcome::CorruptInput { upstream, message } => {
+                    reporter.line(&format!("warning: [{}] {message}", plan.stages[i].name));
+                    retries[i] += 1;
+                    if retries[i] > 3 {
+                        status[i] = Status::Failed;
+                        failure = Some((plan.stages[i].name.clone(), message));
+                    } else {
+                        status[i] = Status::Pending;
+                        if status[upstream] == Status::Done {
+                            status[upstream] = Status::Pending;
+                            manifests[upstream] = None;
+                        }
+                    }
+                }
+                Outcome::Failed(message) => {
+                    status[i] = Status::Failed;
+                    failure.get_or_insert((plan.stages[i].name.clone(), message));
+                }
+                Outcome::Cancelled => {
+                    status[i] = Status::Failed;
+                    cancelled = true;
+                }
+            }
+        }
+    });
+
+    let report = Report {
+        pipeline: plan.pipeline.clone(),
+        variant: plan.variant_label().to_string(),
+        stages: plan
+            .stages
+            .iter()
+            .zip(reports)
+            .zip(&status)
+            .map(|((s, r), st)| {
+                r.unwrap_or_else(|| StageReport {
+                    name: s.name.clone(),
+                    kind: s.kind.clone(),
+                    key: None,
+                    state: if *st == Status::Failed {
+                        "failed"
+                    } else {
+                        "skipped"
+                    }
+                    .into(),
+                    reasons: Vec::new(),
+                    seconds: 0.0,
+                    summary: Vec::new(),
+                })
+            })
+            .collect(),
+    };
+    if let Some((stage, message)) = failure {
+        return Err(RunError::Stage {
+            stage,
+            message,
+            report,
+        });
+    }
+    if cancelled {
+        let finished = status.iter().filter(|s| **s == Status::Done).count();
+        return Err(RunError::Cancelled { finished, report });
+    }
+    cache.write_run(&RunRecord {
+        pipeline: plan.pipeline.clone(),
+        variant: plan.variant_label().to_string(),
+        file: plan.file.display().to_string(),
+        stages: report
+            .stages
+            .iter()
+            .map(|s| (s.name.clone(), s.key.clone().unwrap_or_default()))
+            .collect(),
+    })?;
+    Ok(report)
+}
+
+/// Fresh or stale, per stage, and why; computes nothing.
+pub fn status(plan: &Plan, cache: &Cache) -> Report {
+    let previous = cache.read_run(&plan.pipeline, plan.variant_label());
+    let mut manifests: Vec<Option<Manifest>> = vec![None; plan.stages.len()];
+    let mut stages = Vec::new();
+    for (i, stage) in plan.stages.iter().enumerate() {
+        let mut line = StageReport {
+            name: stage.name.clone(),
+            kind: stage.kind.clone(),
+            key: None,
+            state: "stale".into(),
+            reasons: Vec::new(),
+            seconds: 0.0,
+            summary: Vec::new(),
+        };
+        match key_parts(plan, stage, &manifests) {
+            Ok(Some((parts, _))) => {
+                let key = parts.key();
+                match cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
+                    Some(m) => {
+                        line.state = "fresh".into();
+                        line.seconds = m.seconds;
+                        line.summary = m.summary.clone();
+                        manifests[i] = Some(m);
+                    }
+                    None => {
+                        line.reasons = reasons(cache, previous.as_ref(), &stage.name, &parts, &key)
+                    }
+                }
+                line.key = Some(key);
+            }
+            Ok(None) => {
+                for (slot, from, _) in &stage.inputs {
+                    if manifests[*from].is_none() {
+                        line.reasons.push(format!(
+                            "input `{slot}` (stage `{}`) is stale",
+                            plan.stages[*from].name
+                        ));
+                    }
+                }
+                // Param changes can be told even before the inputs exist.
+                if let Some(old) = previous
+                    .as_ref()
+                    .and_then(|r| r.stages.iter().find(|(n, _)| n == &stage.name))
+                    .and_then(|(_, k)| cache.manifest(k))
+                {
+                    line.reasons
+                        .extend(param_changes(&old.params, &stage.params));
+                }
+            }
+            Err(e) => line.reasons.push(e),
+        }
+        stages.push(line);
+    }
+    Report {
+        pipeline: plan.pipeline.clone(),
+        variant: plan.variant_label().to_string(),
+        stages,
+    }
+}
+
+/// The manifest of a stage whose outputs are in the cache for this plan, if fresh.
+pub fn fresh_manifest(plan: &Plan, cache: &Cache, stage: &str) -> Result<Manifest, String> {
+    let target = plan
+        .index_of(stage)
+        .ok_or_else(|| format!("no stage `{stage}` in this pipeline"))?;
+    let mut manifests: Vec<Option<Manifest>> = vec![None; plan.stages.len()];
+    for (i, s) in plan.stages.iter().enumerate().take(target + 1) {
+        if let Ok(Some((parts, _))) = key_parts(plan, s, &manifests) {
+            manifests[i] = cache
+                .manifest(&parts.key())
+                .filter(|m| cache.outputs_present(m));
+        }
+    }
+    manifests[target].take().ok_or_else(|| {
+        format!(
+            "stage `{stage}` has no fresh outputs: run the pipeline first (`volgrasp run {}`)",
+            plan.file.display()
+        )
+    })
+}
