@@ -267,10 +267,9 @@ impl Cache {
         })
     }
 
-    /// Moves a corrupt artifact aside (kept for inspection as `.corrupt`) so it is rewritten.
-    pub fn quarantine(&self, hash: &str) {
-        let path = self.artifact_path(hash);
-        let _ = fs::rename(&path, path.with_extension("corrupt"));
+    /// Deletes a corrupt artifact (the run has reported it) so that it is rewritten.
+    pub fn discard(&self, hash: &str) {
+        let _ = fs::remove_file(self.artifact_path(hash));
     }
 
     /// The manifest of stage `key`, if it exists and parses. A manifest that does not
@@ -372,8 +371,7 @@ impl Cache {
         }
         for path in self.files_under("artifacts") {
             let hash = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-            let corrupt = path.extension().is_some_and(|e| e == "corrupt");
-            if corrupt || !live_artifacts.contains(hash) {
+            if !live_artifacts.contains(hash) {
                 report.bytes += fs::metadata(&path).map_or(0, |m| m.len());
                 report.artifacts.push(path);
             }
@@ -403,13 +401,6 @@ impl Cache {
                 .and_then(|s| s.to_str())
                 .unwrap_or("")
                 .to_string();
-            if path.extension().is_some_and(|e| e == "corrupt") {
-                report.bad.push(format!(
-                    "{}: set aside as corrupt by an earlier run",
-                    path.display()
-                ));
-                continue;
-            }
             if let Err(e) = self.read_artifact(&name) {
                 report.bad.push(e.to_string());
             }

@@ -76,6 +76,14 @@ impl fmt::Display for Diagnostic {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let gutter = self.line.to_string().len();
         writeln!(f, "error: {}", self.message)?;
+        if self.line == 0 {
+            // About the file as a whole (it could not be read): no line to show.
+            write!(f, "{:gutter$}--> {}", "", self.file)?;
+            if let Some(help) = &self.help {
+                write!(f, "\n{:gutter$} = help: {help}", "")?;
+            }
+            return Ok(());
+        }
         writeln!(
             f,
             "{:gutter$}--> {}:{}:{}",

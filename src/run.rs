@@ -281,7 +281,7 @@ fn execute(
         match cache.read_artifact(hash) {
             Ok(table) => inputs.insert(slot, table),
             Err(e @ (CacheError::Corrupt { .. } | CacheError::Missing { .. })) => {
-                cache.quarantine(hash);
+                cache.discard(hash);
                 if let Some(m) = &upstream[*from] {
                     cache.remove_manifest(&m.key);
                 }

@@ -1,0 +1,201 @@
+//! The cache's promises, end to end: incremental reruns, early cutoff, sweeps, determinism,
+//! corruption, crashes and concurrent runs.
+
+mod common;
+
+use common::{Project, SMALL, finish};
+
+fn edit(project: &Project, from: &str, to: &str) {
+    let path = project.path("p.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains(from), "pipeline has no `{from}`");
+    std::fs::write(&path, text.replacen(from, to, 1)).unwrap();
+}
+
+#[test]
+fn reruns_execute_exactly_what_changed() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    let first = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(first.code, 0, "{}", first.stderr);
+    assert!(first.states().iter().all(|(_, s)| s == "executed"), "{:?}", first.states());
+
+    let second = p.run(&["run", "p.toml", "--json"]);
+    assert!(second.states().iter().all(|(_, s)| s == "cached"), "{:?}", second.states());
+
+    // Writing a default explicitly changes no key.
+    edit(&p, "size = 16", "size = 16\nextent_m = 0.32\nbox = \"fixed\"");
+    let explicit = p.run(&["run", "p.toml", "--json"]);
+    assert!(explicit.states().iter().all(|(_, s)| s == "cached"), "{:?}", explicit.states());
+
+    // One param: that stage and its descendants, nothing else.
+    edit(&p, "views = 2", "views = 4");
+    let status = p.run(&["status", "p.toml", "--json"]);
+    assert_eq!(status.state("scans"), "stale");
+    let reasons = status.json()["stages"].as_array().unwrap().iter().find(|s| s["name"] == "scans").unwrap()["reasons"].to_string();
+    assert!(reasons.contains("param `views` changed from 2 to 4"), "{reasons}");
+    let changed = p.run(&["run", "p.toml", "--json"]);
+    for (stage, state) in changed.states() {
+        let expected = if stage == "scans" || stage == "partials" { "executed" } else { "cached" };
+        assert_eq!(state, expected, "{stage}");
+    }
+
+    // A param that leaves the output bytes unchanged stops there (early cutoff).
+    edit(&p, "keep_depth = true", "keep_depth = true\nnear_m = 0.1");
+    let cutoff = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(cutoff.state("scans"), "executed");
+    assert_eq!(cutoff.state("partials"), "cached");
+}
+
+#[test]
+fn sweep_computes_each_distinct_stage_once() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    let sweep = p.run(&["sweep", "p.toml", "--json"]);
+    assert_eq!(sweep.code, 0, "{}", sweep.stderr);
+    let runs = sweep.json();
+    let runs = runs.as_array().unwrap();
+    assert_eq!(runs.len(), 3);
+    let mut keys = std::collections::BTreeSet::new();
+    let mut executed = 0;
+    for run in runs {
+        for s in run["stages"].as_array().unwrap() {
+            keys.insert(s["key"].as_str().unwrap().to_string());
+            executed += (s["state"] == "executed") as usize;
+        }
+    }
+    assert_eq!(executed, keys.len());
+    // base: 5 stages; three_views: new scans + partials; fine: new voxels + partials.
+    assert_eq!(keys.len(), 9);
+}
+
+fn artifact_names(p: &Project, cache: &str) -> Vec<String> {
+    let mut names = Vec::new();
+    for dir in std::fs::read_dir(p.path(cache).join("artifacts")).unwrap() {
+        for f in std::fs::read_dir(dir.unwrap().path()).unwrap() {
+            names.push(f.unwrap().file_name().to_string_lossy().into_owned());
+        }
+    }
+    names.sort();
+    names
+}
+
+#[test]
+fn same_seed_gives_same_bytes_across_runs_and_jobs() {
+    let p = Project::new();
+    p.write("p.toml", &SMALL.replace("views = 2", "views = 3\ndepth_noise_m = 0.002\ndropout = 0.1"));
+    let cache_a = p.path("a");
+    let cache_b = p.path("b");
+    let a = finish(p.command(&["run", "p.toml", "--jobs", "1", "--json", "--cache", cache_a.to_str().unwrap()]).output().unwrap());
+    let b = finish(p.command(&["run", "p.toml", "--jobs", "2", "--json", "--cache", cache_b.to_str().unwrap()]).output().unwrap());
+    assert_eq!(a.code, 0, "{}", a.stderr);
+    let keys = |r: &common::Ran| r.json()["stages"].as_array().unwrap().iter().map(|s| s["key"].clone()).collect::<Vec<_>>();
+    assert_eq!(keys(&a), keys(&b));
+    assert_eq!(artifact_names(&p, "a"), artifact_names(&p, "b"));
+    // A different seed changes the noisy scans.
+    p.write("q.toml", &SMALL.replace("views = 2", "views = 3\ndepth_noise_m = 0.002\ndropout = 0.1").replace("seed = 3", "seed = 4"));
+    finish(p.command(&["run", "q.toml", "--cache", cache_a.to_str().unwrap()]).output().unwrap());
+    assert!(artifact_names(&p, "a").len() > artifact_names(&p, "b").len());
+}
+
+fn artifact_of(p: &Project, stage: &str) -> std::path::PathBuf {
+    let show = p.run(&["show", "p.toml", stage]);
+    let line = show.stdout.lines().next().unwrap();
+    std::path::PathBuf::from(line.split("file ").nth(1).unwrap().trim())
+}
+
+#[test]
+fn corrupt_and_truncated_artifacts_are_detected_and_recomputed() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+
+    // A flipped bit: `verify` names the file; the next run that reads it recomputes it.
+    let objects = artifact_of(&p, "objects");
+    let mut bytes = std::fs::read(&objects).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x10;
+    std::fs::write(&objects, &bytes).unwrap();
+    let verify = p.run(&["verify"]);
+    assert_ne!(verify.code, 0);
+    assert!(verify.stdout.contains(objects.file_name().unwrap().to_str().unwrap()), "{}", verify.stdout);
+    edit(&p, "views = 2", "views = 3");
+    let rerun = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(rerun.code, 0, "{}", rerun.stderr);
+    assert!(rerun.stderr.contains("corrupt"), "{}", rerun.stderr);
+    assert_eq!(rerun.state("objects"), "executed");
+    assert_eq!(p.run(&["verify"]).code, 0);
+
+    // A truncated file is seen without reading it, by its size.
+    let voxels = artifact_of(&p, "voxels");
+    let bytes = std::fs::read(&voxels).unwrap();
+    std::fs::write(&voxels, &bytes[..bytes.len() / 2]).unwrap();
+    let status = p.run(&["status", "p.toml", "--json"]);
+    assert_eq!(status.state("voxels"), "stale");
+    let rerun = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(rerun.state("voxels"), "executed");
+    assert_eq!(rerun.state("partials"), "cached", "identical re-output keeps descendants fresh");
+    assert_eq!(p.run(&["verify"]).code, 0);
+}
+
+#[test]
+fn kill_9_mid_run_leaves_a_consistent_cache_and_resumes() {
+    let p = Project::new();
+    // Slow enough that the kill lands while scans are being computed.
+    p.write("p.toml", &SMALL.replace("views = 2", "views = 60").replace("resolution = [48, 48]", "resolution = [256, 256]").replace("per_category = 1", "per_category = 3"));
+    let mut child = p.command(&["run", "p.toml", "--jobs", "1"]).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stderr));
+    // Wait until a stage has finished and the scans are under way, then kill -9.
+    while let Some(Ok(line)) = lines.next() {
+        if line.starts_with("[scans] running") {
+            break;
+        }
+    }
+    std::thread::sleep(std::time::Duration::from_millis(150));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert_eq!(p.run(&["verify"]).code, 0, "cache must be consistent after kill -9");
+    let resumed = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(resumed.code, 0, "{}", resumed.stderr);
+    assert_eq!(resumed.state("objects"), "cached");
+    assert_eq!(p.run(&["verify"]).code, 0);
+}
+
+#[test]
+fn two_concurrent_runs_on_one_cache_both_succeed() {
+    let p = Project::new();
+    p.write("p.toml", &SMALL.replace("views = 2", "views = 12"));
+    let a = p.command(&["run", "p.toml", "--json"]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let b = p.command(&["run", "p.toml", "--json", "--variant", "fine"]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let c = p.command(&["run", "p.toml", "--json"]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let results: Vec<_> = [a, b, c].into_iter().map(|child| finish(child.wait_with_output().unwrap())).collect();
+    for r in &results {
+        assert_eq!(r.code, 0, "{}", r.stderr);
+    }
+    // The shared stages were computed once between the runs of the base pipeline.
+    let executed = |stage: &str| [&results[0], &results[2]].iter().filter(|r| r.state(stage) == "executed").count();
+    assert!(executed("scans") <= 1);
+    assert_eq!(p.run(&["verify"]).code, 0);
+    let again = p.run(&["run", "p.toml", "--json"]);
+    assert!(again.states().iter().all(|(_, s)| s == "cached"));
+}
+
+#[test]
+fn gc_keeps_what_recorded_runs_use() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["sweep", "p.toml"]).code, 0);
+    let dry = p.run(&["gc", "--dry-run"]);
+    assert!(dry.stdout.contains("would remove 0 artifacts"), "{}", dry.stdout);
+    edit(&p, "views = 2", "views = 5");
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    // Only the old base partials are unused: the old scans are still the `fine` variant's.
+    let gc = p.run(&["gc"]);
+    assert!(gc.stdout.contains("removed 1 artifacts"), "{}", gc.stdout);
+    assert_eq!(p.run(&["verify"]).code, 0);
+    let after = p.run(&["run", "p.toml", "--json"]);
+    assert!(after.states().iter().all(|(_, s)| s == "cached"));
+    let variant = p.run(&["run", "p.toml", "--variant", "three_views", "--json"]);
+    assert!(variant.states().iter().all(|(_, s)| s == "cached"), "variants' records are roots too");
+}

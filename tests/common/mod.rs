@@ -1,0 +1,116 @@
+//! Helpers for end-to-end tests: a temporary project folder with its own cache, and the
+//! `volgrasp` binary run in it.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub struct Project {
+    pub dir: tempfile::TempDir,
+}
+
+pub struct Ran {
+    pub code: i32,
+    pub stdout: String,
+    pub stderr: String,
+}
+
+impl Ran {
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::from_str(&self.stdout).unwrap_or_else(|e| panic!("not JSON ({e}):\n{}\n{}", self.stdout, self.stderr))
+    }
+
+    /// stage name → state, from a `--json` run or status.
+    pub fn states(&self) -> Vec<(String, String)> {
+        self.json()["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| (s["name"].as_str().unwrap().to_string(), s["state"].as_str().unwrap().to_string()))
+            .collect()
+    }
+
+    pub fn state(&self, stage: &str) -> String {
+        self.states().into_iter().find(|(n, _)| n == stage).unwrap_or_else(|| panic!("no stage {stage}")).1
+    }
+}
+
+/// A small, fast pipeline exercising every geometry stage.
+pub const SMALL: &str = r#"
+[pipeline]
+name = "small"
+seed = 3
+
+[stage.objects]
+kind = "objects"
+per_category = 1
+segments = 12
+
+[stage.scans]
+kind = "scans"
+in = { objects = "objects" }
+views = 2
+resolution = [48, 48]
+keep_depth = true
+
+[stage.voxels]
+kind = "voxels"
+in = { objects = "objects" }
+size = 16
+
+[stage.partials]
+kind = "partials"
+in = { scans = "scans", voxels = "voxels" }
+
+[stage.split]
+kind = "split"
+in = { objects = "objects" }
+
+[variant.three_views]
+"scans.views" = 3
+
+[variant.fine]
+"voxels.size" = 24
+"#;
+
+impl Project {
+    pub fn new() -> Self {
+        Project { dir: tempfile::tempdir().unwrap() }
+    }
+
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    pub fn write(&self, name: &str, text: &str) -> PathBuf {
+        let path = self.path(name);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+
+    pub fn command(&self, args: &[&str]) -> Command {
+        self.command_with(Path::new(env!("CARGO_BIN_EXE_volgrasp")), args)
+    }
+
+    pub fn command_with(&self, program: &Path, args: &[&str]) -> Command {
+        let mut c = Command::new(program);
+        c.args(args).current_dir(self.dir.path()).env("VOLGRASP_CACHE", self.path("cache")).env_remove("RUST_BACKTRACE");
+        c
+    }
+
+    pub fn run(&self, args: &[&str]) -> Ran {
+        finish(self.command(args).output().unwrap())
+    }
+}
+
+pub fn finish(out: Output) -> Ran {
+    let ran = Ran {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    };
+    assert!(!ran.stderr.contains("panicked"), "volgrasp panicked:\n{}", ran.stderr);
+    ran
+}
