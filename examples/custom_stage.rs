@@ -12,7 +12,9 @@ use std::process::ExitCode;
 use serde::{Deserialize, Serialize};
 use volgrasp::Registry;
 use volgrasp::api::arrow_array::{Float64Array, StringArray, UInt32Array};
-use volgrasp::api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column};
+use volgrasp::api::{
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
+};
 
 /// Typed params with defaults; unknown keys in the pipeline file are errors.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -24,7 +26,9 @@ struct VolumeStatsParams {
 
 impl Default for VolumeStatsParams {
     fn default() -> Self {
-        VolumeStatsParams { min_volume_cm3: 0.0 }
+        VolumeStatsParams {
+            min_volume_cm3: 0.0,
+        }
     }
 }
 
@@ -35,8 +39,14 @@ impl Stage for VolumeStats {
     const KIND: &'static str = "volume_stats";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Mean and largest solid volume per category.";
-    const INPUTS: &'static [Slot] = &[Slot { name: "voxels", doc: "the `grids` table of a `voxels` stage" }];
-    const OUTPUTS: &'static [Slot] = &[Slot { name: "stats", doc: "category, objects, mean_cm3, max_cm3" }];
+    const INPUTS: &'static [Slot] = &[Slot {
+        name: "voxels",
+        doc: "the `grids` table of a `voxels` stage",
+    }];
+    const OUTPUTS: &'static [Slot] = &[Slot {
+        name: "stats",
+        doc: "category, objects, mean_cm3, max_cm3",
+    }];
 
     fn validate(&self, p: &VolumeStatsParams) -> Result<(), ParamError> {
         if p.min_volume_cm3 < 0.0 {
@@ -45,23 +55,54 @@ impl Stage for VolumeStats {
         Ok(())
     }
 
-    fn run(&self, p: &VolumeStatsParams, inputs: &Inputs, _ctx: &Context) -> Result<Outputs, StageError> {
+    fn run(
+        &self,
+        p: &VolumeStatsParams,
+        inputs: &Inputs,
+        _ctx: &Context,
+    ) -> Result<Outputs, StageError> {
         let grids = inputs.get("voxels")?;
         let categories = column::<StringArray>(grids, "category")?;
         let volumes = column::<Float64Array>(grids, "volume_cm3")?;
         let mut by_category: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
         for row in 0..grids.num_rows() {
             if volumes.value(row) >= p.min_volume_cm3 {
-                by_category.entry(categories.value(row)).or_default().push(volumes.value(row));
+                by_category
+                    .entry(categories.value(row))
+                    .or_default()
+                    .push(volumes.value(row));
             }
         }
         let table = TableBuilder::new()
-            .column("category", StringArray::from_iter_values(by_category.keys()))
-            .column("objects", UInt32Array::from_iter_values(by_category.values().map(|v| v.len() as u32)))
-            .column("mean_cm3", Float64Array::from_iter_values(by_category.values().map(|v| v.iter().sum::<f64>() / v.len() as f64)))
-            .column("max_cm3", Float64Array::from_iter_values(by_category.values().map(|v| v.iter().cloned().fold(0.0, f64::max))))
+            .column(
+                "category",
+                StringArray::from_iter_values(by_category.keys()),
+            )
+            .column(
+                "objects",
+                UInt32Array::from_iter_values(by_category.values().map(|v| v.len() as u32)),
+            )
+            .column(
+                "mean_cm3",
+                Float64Array::from_iter_values(
+                    by_category
+                        .values()
+                        .map(|v| v.iter().sum::<f64>() / v.len() as f64),
+                ),
+            )
+            .column(
+                "max_cm3",
+                Float64Array::from_iter_values(
+                    by_category
+                        .values()
+                        .map(|v| v.iter().cloned().fold(0.0, f64::max)),
+                ),
+            )
             .build()?;
-        Ok(Outputs::new().with("stats", table).summary(format!("volume statistics of {} categories", by_category.len())))
+        Ok(Outputs::new().with("stats", table).summary(format!(
+            "volume statistics of {} categories",
+            by_category.len()
+        )))
     }
 }
 

@@ -18,25 +18,54 @@ fn reruns_execute_exactly_what_changed() {
     p.write("p.toml", SMALL);
     let first = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(first.code, 0, "{}", first.stderr);
-    assert!(first.states().iter().all(|(_, s)| s == "executed"), "{:?}", first.states());
+    assert!(
+        first.states().iter().all(|(_, s)| s == "executed"),
+        "{:?}",
+        first.states()
+    );
 
     let second = p.run(&["run", "p.toml", "--json"]);
-    assert!(second.states().iter().all(|(_, s)| s == "cached"), "{:?}", second.states());
+    assert!(
+        second.states().iter().all(|(_, s)| s == "cached"),
+        "{:?}",
+        second.states()
+    );
 
     // Writing a default explicitly changes no key.
-    edit(&p, "size = 16", "size = 16\nextent_m = 0.32\nbox = \"fixed\"");
+    edit(
+        &p,
+        "size = 16",
+        "size = 16\nextent_m = 0.32\nbox = \"fixed\"",
+    );
     let explicit = p.run(&["run", "p.toml", "--json"]);
-    assert!(explicit.states().iter().all(|(_, s)| s == "cached"), "{:?}", explicit.states());
+    assert!(
+        explicit.states().iter().all(|(_, s)| s == "cached"),
+        "{:?}",
+        explicit.states()
+    );
 
     // One param: that stage and its descendants, nothing else.
     edit(&p, "views = 2", "views = 4");
     let status = p.run(&["status", "p.toml", "--json"]);
     assert_eq!(status.state("scans"), "stale");
-    let reasons = status.json()["stages"].as_array().unwrap().iter().find(|s| s["name"] == "scans").unwrap()["reasons"].to_string();
-    assert!(reasons.contains("param `views` changed from 2 to 4"), "{reasons}");
+    let reasons = status.json()["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "scans")
+        .unwrap()["reasons"]
+        .to_string();
+    assert!(
+        reasons.contains("param `views` changed from 2 to 4"),
+        "{reasons}"
+    );
     let changed = p.run(&["run", "p.toml", "--json"]);
     for (stage, state) in changed.states() {
-        let expected = if stage == "scans" || stage == "partials" { "executed" } else { "cached" };
+        let expected = if stage == "scans" || stage == "partials" {
+            "executed"
+        } else {
+            "cached"
+        };
         assert_eq!(state, expected, "{stage}");
     }
 
@@ -83,18 +112,67 @@ fn artifact_names(p: &Project, cache: &str) -> Vec<String> {
 #[test]
 fn same_seed_gives_same_bytes_across_runs_and_jobs() {
     let p = Project::new();
-    p.write("p.toml", &SMALL.replace("views = 2", "views = 3\ndepth_noise_m = 0.002\ndropout = 0.1"));
+    p.write(
+        "p.toml",
+        &SMALL.replace(
+            "views = 2",
+            "views = 3\ndepth_noise_m = 0.002\ndropout = 0.1",
+        ),
+    );
     let cache_a = p.path("a");
     let cache_b = p.path("b");
-    let a = finish(p.command(&["run", "p.toml", "--jobs", "1", "--json", "--cache", cache_a.to_str().unwrap()]).output().unwrap());
-    let b = finish(p.command(&["run", "p.toml", "--jobs", "2", "--json", "--cache", cache_b.to_str().unwrap()]).output().unwrap());
+    let a = finish(
+        p.command(&[
+            "run",
+            "p.toml",
+            "--jobs",
+            "1",
+            "--json",
+            "--cache",
+            cache_a.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap(),
+    );
+    let b = finish(
+        p.command(&[
+            "run",
+            "p.toml",
+            "--jobs",
+            "2",
+            "--json",
+            "--cache",
+            cache_b.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap(),
+    );
     assert_eq!(a.code, 0, "{}", a.stderr);
-    let keys = |r: &common::Ran| r.json()["stages"].as_array().unwrap().iter().map(|s| s["key"].clone()).collect::<Vec<_>>();
+    let keys = |r: &common::Ran| {
+        r.json()["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["key"].clone())
+            .collect::<Vec<_>>()
+    };
     assert_eq!(keys(&a), keys(&b));
     assert_eq!(artifact_names(&p, "a"), artifact_names(&p, "b"));
     // A different seed changes the noisy scans.
-    p.write("q.toml", &SMALL.replace("views = 2", "views = 3\ndepth_noise_m = 0.002\ndropout = 0.1").replace("seed = 3", "seed = 4"));
-    finish(p.command(&["run", "q.toml", "--cache", cache_a.to_str().unwrap()]).output().unwrap());
+    p.write(
+        "q.toml",
+        &SMALL
+            .replace(
+                "views = 2",
+                "views = 3\ndepth_noise_m = 0.002\ndropout = 0.1",
+            )
+            .replace("seed = 3", "seed = 4"),
+    );
+    finish(
+        p.command(&["run", "q.toml", "--cache", cache_a.to_str().unwrap()])
+            .output()
+            .unwrap(),
+    );
     assert!(artifact_names(&p, "a").len() > artifact_names(&p, "b").len());
 }
 
@@ -118,7 +196,13 @@ fn corrupt_and_truncated_artifacts_are_detected_and_recomputed() {
     std::fs::write(&objects, &bytes).unwrap();
     let verify = p.run(&["verify"]);
     assert_ne!(verify.code, 0);
-    assert!(verify.stdout.contains(objects.file_name().unwrap().to_str().unwrap()), "{}", verify.stdout);
+    assert!(
+        verify
+            .stdout
+            .contains(objects.file_name().unwrap().to_str().unwrap()),
+        "{}",
+        verify.stdout
+    );
     edit(&p, "views = 2", "views = 3");
     let rerun = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(rerun.code, 0, "{}", rerun.stderr);
@@ -134,7 +218,11 @@ fn corrupt_and_truncated_artifacts_are_detected_and_recomputed() {
     assert_eq!(status.state("voxels"), "stale");
     let rerun = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(rerun.state("voxels"), "executed");
-    assert_eq!(rerun.state("partials"), "cached", "identical re-output keeps descendants fresh");
+    assert_eq!(
+        rerun.state("partials"),
+        "cached",
+        "identical re-output keeps descendants fresh"
+    );
     assert_eq!(p.run(&["verify"]).code, 0);
 }
 
@@ -142,8 +230,18 @@ fn corrupt_and_truncated_artifacts_are_detected_and_recomputed() {
 fn kill_9_mid_run_leaves_a_consistent_cache_and_resumes() {
     let p = Project::new();
     // Slow enough that the kill lands while scans are being computed.
-    p.write("p.toml", &SMALL.replace("views = 2", "views = 60").replace("resolution = [48, 48]", "resolution = [256, 256]").replace("per_category = 1", "per_category = 3"));
-    let mut child = p.command(&["run", "p.toml", "--jobs", "1"]).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    p.write(
+        "p.toml",
+        &SMALL
+            .replace("views = 2", "views = 60")
+            .replace("resolution = [48, 48]", "resolution = [256, 256]")
+            .replace("per_category = 1", "per_category = 3"),
+    );
+    let mut child = p
+        .command(&["run", "p.toml", "--jobs", "1"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
     let stderr = child.stderr.take().unwrap();
     let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stderr));
     // Wait until a stage has finished and the scans are under way, then kill -9.
@@ -155,7 +253,11 @@ fn kill_9_mid_run_leaves_a_consistent_cache_and_resumes() {
     std::thread::sleep(std::time::Duration::from_millis(150));
     child.kill().unwrap();
     child.wait().unwrap();
-    assert_eq!(p.run(&["verify"]).code, 0, "cache must be consistent after kill -9");
+    assert_eq!(
+        p.run(&["verify"]).code,
+        0,
+        "cache must be consistent after kill -9"
+    );
     let resumed = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(resumed.code, 0, "{}", resumed.stderr);
     assert_eq!(resumed.state("objects"), "cached");
@@ -166,15 +268,38 @@ fn kill_9_mid_run_leaves_a_consistent_cache_and_resumes() {
 fn two_concurrent_runs_on_one_cache_both_succeed() {
     let p = Project::new();
     p.write("p.toml", &SMALL.replace("views = 2", "views = 12"));
-    let a = p.command(&["run", "p.toml", "--json"]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
-    let b = p.command(&["run", "p.toml", "--json", "--variant", "fine"]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
-    let c = p.command(&["run", "p.toml", "--json"]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
-    let results: Vec<_> = [a, b, c].into_iter().map(|child| finish(child.wait_with_output().unwrap())).collect();
+    let a = p
+        .command(&["run", "p.toml", "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let b = p
+        .command(&["run", "p.toml", "--json", "--variant", "fine"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let c = p
+        .command(&["run", "p.toml", "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let results: Vec<_> = [a, b, c]
+        .into_iter()
+        .map(|child| finish(child.wait_with_output().unwrap()))
+        .collect();
     for r in &results {
         assert_eq!(r.code, 0, "{}", r.stderr);
     }
     // The shared stages were computed once between the runs of the base pipeline.
-    let executed = |stage: &str| [&results[0], &results[2]].iter().filter(|r| r.state(stage) == "executed").count();
+    let executed = |stage: &str| {
+        [&results[0], &results[2]]
+            .iter()
+            .filter(|r| r.state(stage) == "executed")
+            .count()
+    };
     assert!(executed("scans") <= 1);
     assert_eq!(p.run(&["verify"]).code, 0);
     let again = p.run(&["run", "p.toml", "--json"]);
@@ -187,7 +312,11 @@ fn gc_keeps_what_recorded_runs_use() {
     p.write("p.toml", SMALL);
     assert_eq!(p.run(&["sweep", "p.toml"]).code, 0);
     let dry = p.run(&["gc", "--dry-run"]);
-    assert!(dry.stdout.contains("would remove 0 artifacts"), "{}", dry.stdout);
+    assert!(
+        dry.stdout.contains("would remove 0 artifacts"),
+        "{}",
+        dry.stdout
+    );
     edit(&p, "views = 2", "views = 5");
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
     // Only the old base partials are unused: the old scans are still the `fine` variant's.
@@ -197,5 +326,8 @@ fn gc_keeps_what_recorded_runs_use() {
     let after = p.run(&["run", "p.toml", "--json"]);
     assert!(after.states().iter().all(|(_, s)| s == "cached"));
     let variant = p.run(&["run", "p.toml", "--variant", "three_views", "--json"]);
-    assert!(variant.states().iter().all(|(_, s)| s == "cached"), "variants' records are roots too");
+    assert!(
+        variant.states().iter().all(|(_, s)| s == "cached"),
+        "variants' records are roots too"
+    );
 }

@@ -9,19 +9,37 @@ fn show_prints_schema_rows_and_machine_formats() {
     let p = Project::new();
     p.write("p.toml", SMALL);
     let stale = p.run(&["show", "p.toml", "voxels"]);
-    assert!(stale.stderr.contains("run the pipeline first"), "{}", stale.stderr);
+    assert!(
+        stale.stderr.contains("run the pipeline first"),
+        "{}",
+        stale.stderr
+    );
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
     let table = p.run(&["show", "p.toml", "voxels"]);
-    assert!(table.stdout.contains("voxels.grids: 6 rows") && table.stdout.contains("grid: Binary") && table.stdout.contains("<512 bytes>"), "{}", table.stdout);
+    assert!(
+        table.stdout.contains("voxels.grids: 6 rows")
+            && table.stdout.contains("grid: Binary")
+            && table.stdout.contains("<512 bytes>"),
+        "{}",
+        table.stdout
+    );
     let csv = p.run(&["show", "p.toml", "split", "--format", "csv"]);
     assert_eq!(csv.stdout.lines().count(), 7);
-    assert!(csv.stdout.starts_with("object_id,category,split\n"), "{}", csv.stdout);
+    assert!(
+        csv.stdout.starts_with("object_id,category,split\n"),
+        "{}",
+        csv.stdout
+    );
     let json = p.run(&["show", "p.toml", "scans", "--format", "json"]);
     let rows: serde_json::Value = serde_json::from_str(&json.stdout).unwrap();
     assert_eq!(rows.as_array().unwrap().len(), 12);
     assert_eq!(rows[0]["pose"].as_array().unwrap().len(), 16);
     let wrong = p.run(&["show", "p.toml", "voxel"]);
-    assert!(wrong.stderr.contains("did you mean `voxels`?"), "{}", wrong.stderr);
+    assert!(
+        wrong.stderr.contains("did you mean `voxels`?"),
+        "{}",
+        wrong.stderr
+    );
 }
 
 #[test]
@@ -29,9 +47,19 @@ fn dag_as_text_and_dot() {
     let p = Project::new();
     p.write("p.toml", SMALL);
     let text = p.run(&["dag", "p.toml"]);
-    assert!(text.stdout.contains("partials (partials)  [scans ← scans.views, voxels ← voxels.grids]"), "{}", text.stdout);
+    assert!(
+        text.stdout
+            .contains("partials (partials)  [scans ← scans.views, voxels ← voxels.grids]"),
+        "{}",
+        text.stdout
+    );
     let dot = p.run(&["dag", "p.toml", "--format", "dot"]);
-    assert!(dot.stdout.starts_with("digraph \"small\"") && dot.stdout.contains("\"objects\" -> \"scans\""), "{}", dot.stdout);
+    assert!(
+        dot.stdout.starts_with("digraph \"small\"")
+            && dot.stdout.contains("\"objects\" -> \"scans\""),
+        "{}",
+        dot.stdout
+    );
 }
 
 #[test]
@@ -39,17 +67,30 @@ fn export_writes_meshes_binvox_and_depth_png() {
     let p = Project::new();
     p.write("p.toml", SMALL);
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
-    let object = "power_transmission/spur_gear_000";
+    let object = "brake_clutch_coupling/brake_disc_000";
     for out in ["g.ply", "g.obj", "g.binvox"] {
-        let r = p.run(&["export", "p.toml", "voxels", "--object", object, "--out", out]);
+        let r = p.run(&[
+            "export", "p.toml", "voxels", "--object", object, "--out", out,
+        ]);
         assert_eq!(r.code, 0, "{}", r.stderr);
-        assert!(std::fs::metadata(p.path(out)).unwrap().len() > 50, "{out} is nearly empty");
+        assert!(
+            std::fs::metadata(p.path(out)).unwrap().len() > 50,
+            "{out} is nearly empty"
+        );
     }
-    assert!(std::fs::read_to_string(p.path("g.ply")).unwrap().starts_with("ply\n"));
-    let png = p.run(&["export", "p.toml", "scans", "--object", object, "--view", "1", "--out", "d.png"]);
+    assert!(
+        std::fs::read_to_string(p.path("g.ply"))
+            .unwrap()
+            .starts_with("ply\n")
+    );
+    let png = p.run(&[
+        "export", "p.toml", "scans", "--object", object, "--view", "1", "--out", "d.png",
+    ]);
     assert_eq!(png.code, 0, "{}", png.stderr);
     assert_eq!(&std::fs::read(p.path("d.png")).unwrap()[1..4], b"PNG");
-    let partial = p.run(&["export", "p.toml", "partials", "--object", object, "--out", "x.ply"]);
+    let partial = p.run(&[
+        "export", "p.toml", "partials", "--object", object, "--out", "x.ply",
+    ]);
     assert!(partial.stderr.contains("--view"), "{}", partial.stderr);
 }
 
@@ -57,21 +98,63 @@ fn export_writes_meshes_binvox_and_depth_png() {
 fn kinds_lists_params_with_defaults() {
     let p = Project::new();
     let r = p.run(&["kinds", "scans"]);
-    assert!(r.stdout.contains("distance_m = 1.6") && r.stdout.contains("in  objects"), "{}", r.stdout);
+    assert!(
+        r.stdout.contains("distance_m = 1.6") && r.stdout.contains("in  objects"),
+        "{}",
+        r.stdout
+    );
 }
 
 #[test]
 fn custom_stage_example_runs_from_a_pipeline_file() {
     let p = Project::new();
-    let exe = std::path::Path::new(env!("CARGO_BIN_EXE_volgrasp")).parent().unwrap().join("examples").join("custom_stage");
-    assert!(exe.exists(), "build the examples first (cargo test builds them)");
-    let pipeline = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/custom_stage.toml");
-    let run = common::finish(p.command_with(&exe, &["run", pipeline.to_str().unwrap()]).output().unwrap());
+    let exe = std::path::Path::new(env!("CARGO_BIN_EXE_volgrasp"))
+        .parent()
+        .unwrap()
+        .join("examples")
+        .join("custom_stage");
+    assert!(
+        exe.exists(),
+        "build the examples first (cargo test builds them)"
+    );
+    let pipeline =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/custom_stage.toml");
+    let run = common::finish(
+        p.command_with(&exe, &["run", pipeline.to_str().unwrap()])
+            .output()
+            .unwrap(),
+    );
     assert_eq!(run.code, 0, "{}", run.stderr);
-    assert!(run.stdout.contains("volume statistics of 6 categories"), "{}", run.stdout);
-    let show = common::finish(p.command_with(&exe, &["show", pipeline.to_str().unwrap(), "stats", "--format", "csv"]).output().unwrap());
-    assert!(show.stdout.starts_with("category,objects,mean_cm3,max_cm3\n"), "{}", show.stdout);
+    assert!(
+        run.stdout.contains("volume statistics of 6 categories"),
+        "{}",
+        run.stdout
+    );
+    let show = common::finish(
+        p.command_with(
+            &exe,
+            &[
+                "show",
+                pipeline.to_str().unwrap(),
+                "stats",
+                "--format",
+                "csv",
+            ],
+        )
+        .output()
+        .unwrap(),
+    );
+    assert!(
+        show.stdout
+            .starts_with("category,objects,mean_cm3,max_cm3\n"),
+        "{}",
+        show.stdout
+    );
     // The stock binary does not know the kind, and says which kinds it has.
     let stock = p.run(&["check", pipeline.to_str().unwrap()]);
-    assert!(stock.stderr.contains("unknown stage kind `volume_stats`"), "{}", stock.stderr);
+    assert!(
+        stock.stderr.contains("unknown stage kind `volume_stats`"),
+        "{}",
+        stock.stderr
+    );
 }

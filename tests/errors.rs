@@ -41,19 +41,44 @@ fn mistyped_param_names_the_key_and_the_default() {
 #[test]
 fn unknown_kind_and_section_are_named() {
     let e = check_error(&SMALL.replace("kind = \"scans\"", "kind = \"scan\""));
-    assert!(e.contains("unknown stage kind `scan`") && e.contains("did you mean `scans`?"), "{e}");
+    assert!(
+        e.contains("unknown stage kind `scan`") && e.contains("did you mean `scans`?"),
+        "{e}"
+    );
     let e = check_error(&format!("{SMALL}\n[stages.x]\nkind = \"objects\"\n"));
-    assert!(e.contains("unknown section `stages`") && e.contains("did you mean `stage`?"), "{e}");
+    assert!(
+        e.contains("unknown section `stages`") && e.contains("did you mean `stage`?"),
+        "{e}"
+    );
 }
 
 #[test]
 fn missing_and_unknown_inputs() {
-    let e = check_error(&SMALL.replace("in = { scans = \"scans\", voxels = \"voxels\" }", "in = { scans = \"scans\" }"));
-    assert!(e.contains("stage `partials` (kind `partials`) needs input `voxels`"), "{e}");
-    let e = check_error(&SMALL.replace("in = { scans = \"scans\", voxels = \"voxels\" }", "in = { scans = \"scan\", voxels = \"voxels\" }"));
-    assert!(e.contains("names stage `scan`, which does not exist") && e.contains("did you mean `scans`?"), "{e}");
-    let e = check_error(&SMALL.replace("in = { scans = \"scans\", voxels = \"voxels\" }", "in = { scans = \"scans.view\", voxels = \"voxels\" }"));
-    assert!(e.contains("stage `scans` has no output `view`") && e.contains("did you mean `views`?"), "{e}");
+    let e = check_error(&SMALL.replace(
+        "in = { scans = \"scans\", voxels = \"voxels\" }",
+        "in = { scans = \"scans\" }",
+    ));
+    assert!(
+        e.contains("stage `partials` (kind `partials`) needs input `voxels`"),
+        "{e}"
+    );
+    let e = check_error(&SMALL.replace(
+        "in = { scans = \"scans\", voxels = \"voxels\" }",
+        "in = { scans = \"scan\", voxels = \"voxels\" }",
+    ));
+    assert!(
+        e.contains("names stage `scan`, which does not exist")
+            && e.contains("did you mean `scans`?"),
+        "{e}"
+    );
+    let e = check_error(&SMALL.replace(
+        "in = { scans = \"scans\", voxels = \"voxels\" }",
+        "in = { scans = \"scans.view\", voxels = \"voxels\" }",
+    ));
+    assert!(
+        e.contains("stage `scans` has no output `view`") && e.contains("did you mean `views`?"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -66,7 +91,10 @@ fn cycles_are_named_stage_by_stage() {
 #[test]
 fn variant_that_overrides_nothing() {
     let e = check_error(&SMALL.replace("\"scans.views\" = 3", "\"scans.veiws\" = 3"));
-    assert!(e.contains("kind `scans` has no param `veiws`") && e.contains("did you mean `views`?"), "{e}");
+    assert!(
+        e.contains("kind `scans` has no param `veiws`") && e.contains("did you mean `views`?"),
+        "{e}"
+    );
     let e = check_error(&SMALL.replace("\"scans.views\" = 3", "\"scan.views\" = 3"));
     assert!(e.contains("there is no stage `scan`"), "{e}");
     let e = check_error(&SMALL.replace("\"scans.views\" = 3", "\"scans.views\" = \"x\""));
@@ -74,7 +102,12 @@ fn variant_that_overrides_nothing() {
     let p = Project::new();
     p.write("p.toml", SMALL);
     let r = p.run(&["run", "p.toml", "--variant", "three_view"]);
-    assert!(r.stderr.contains("no variant `three_view`") && r.stderr.contains("did you mean `three_views`?"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("no variant `three_view`")
+            && r.stderr.contains("did you mean `three_views`?"),
+        "{}",
+        r.stderr
+    );
 }
 
 #[test]
@@ -82,7 +115,11 @@ fn missing_pipeline_file() {
     let p = Project::new();
     let r = p.run(&["run", "nope.toml"]);
     assert_ne!(r.code, 0);
-    assert!(r.stderr.contains("nope.toml") && r.stderr.contains("cannot read pipeline file"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("nope.toml") && r.stderr.contains("cannot read pipeline file"),
+        "{}",
+        r.stderr
+    );
 }
 
 const FOLDER: &str = r#"
@@ -102,7 +139,9 @@ fn cube_obj(scale: f64) -> String {
         let c = |b: usize| if i & b == 0 { -scale } else { scale };
         s += &format!("v {} {} {}\n", c(1), c(2), c(4));
     }
-    for f in ["1 3 4 2", "5 6 8 7", "1 2 6 5", "3 7 8 4", "1 5 7 3", "2 4 8 6"] {
+    for f in [
+        "1 3 4 2", "5 6 8 7", "1 2 6 5", "3 7 8 4", "1 5 7 3", "2 4 8 6",
+    ] {
         s += &format!("f {f}\n");
     }
     s
@@ -114,16 +153,32 @@ fn mesh_folder_import_repairs_and_reports_junk() {
     p.write("p.toml", FOLDER);
     let missing = p.run(&["run", "p.toml"]);
     assert_ne!(missing.code, 0);
-    assert!(missing.stderr.contains("stage `objects` failed") && missing.stderr.contains("meshes` does not exist"), "{}", missing.stderr);
+    assert!(
+        missing.stderr.contains("stage `objects` failed")
+            && missing.stderr.contains("meshes` does not exist"),
+        "{}",
+        missing.stderr
+    );
 
     p.write("meshes/boxes/cube.obj", &cube_obj(0.05));
-    p.write("meshes/boxes/junk.obj", &(cube_obj(0.04) + "v nan nan nan\nf 1 2 9\nf 1 1 2\n"));
+    p.write(
+        "meshes/boxes/junk.obj",
+        &(cube_obj(0.04) + "v nan nan nan\nf 1 2 9\nf 1 1 2\n"),
+    );
     p.write("meshes/boxes/broken.off", "OFF\n3 1 0\n0 0 0\n1 zz 0\n");
     p.write("meshes/boxes/empty.stl", "solid x\nendsolid x\n");
     let r = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
-    assert!(r.stderr.contains("broken.off") && r.stderr.contains("skipped"), "{}", r.stderr);
-    assert!(r.stderr.contains("junk.obj") && r.stderr.contains("1 non-finite vertices"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("broken.off") && r.stderr.contains("skipped"),
+        "{}",
+        r.stderr
+    );
+    assert!(
+        r.stderr.contains("junk.obj") && r.stderr.contains("1 non-finite vertices"),
+        "{}",
+        r.stderr
+    );
     let show = p.run(&["show", "p.toml", "voxels", "--format", "json"]);
     let rows: serde_json::Value = serde_json::from_str(&show.stdout).unwrap();
     let rows = rows.as_array().unwrap();
@@ -136,7 +191,13 @@ fn mesh_folder_import_repairs_and_reports_junk() {
     assert_eq!(again.state("objects"), "executed");
 
     // strict = true turns a skipped file into an error naming it.
-    p.write("p.toml", &FOLDER.replace("source = { dir = \"meshes\" }", "source = { dir = \"meshes\" }\nstrict = true"));
+    p.write(
+        "p.toml",
+        &FOLDER.replace(
+            "source = { dir = \"meshes\" }",
+            "source = { dir = \"meshes\" }\nstrict = true",
+        ),
+    );
     let strict = p.run(&["run", "p.toml"]);
     assert_ne!(strict.code, 0);
     assert!(strict.stderr.contains("broken.off"), "{}", strict.stderr);

@@ -18,7 +18,8 @@ pub struct Ran {
 
 impl Ran {
     pub fn json(&self) -> serde_json::Value {
-        serde_json::from_str(&self.stdout).unwrap_or_else(|e| panic!("not JSON ({e}):\n{}\n{}", self.stdout, self.stderr))
+        serde_json::from_str(&self.stdout)
+            .unwrap_or_else(|e| panic!("not JSON ({e}):\n{}\n{}", self.stdout, self.stderr))
     }
 
     /// stage name → state, from a `--json` run or status.
@@ -27,12 +28,21 @@ impl Ran {
             .as_array()
             .unwrap()
             .iter()
-            .map(|s| (s["name"].as_str().unwrap().to_string(), s["state"].as_str().unwrap().to_string()))
+            .map(|s| {
+                (
+                    s["name"].as_str().unwrap().to_string(),
+                    s["state"].as_str().unwrap().to_string(),
+                )
+            })
             .collect()
     }
 
     pub fn state(&self, stage: &str) -> String {
-        self.states().into_iter().find(|(n, _)| n == stage).unwrap_or_else(|| panic!("no stage {stage}")).1
+        self.states()
+            .into_iter()
+            .find(|(n, _)| n == stage)
+            .unwrap_or_else(|| panic!("no stage {stage}"))
+            .1
     }
 }
 
@@ -76,7 +86,9 @@ in = { objects = "objects" }
 
 impl Project {
     pub fn new() -> Self {
-        Project { dir: tempfile::tempdir().unwrap() }
+        Project {
+            dir: tempfile::tempdir().unwrap(),
+        }
     }
 
     pub fn path(&self, name: &str) -> PathBuf {
@@ -96,7 +108,10 @@ impl Project {
 
     pub fn command_with(&self, program: &Path, args: &[&str]) -> Command {
         let mut c = Command::new(program);
-        c.args(args).current_dir(self.dir.path()).env("VOLGRASP_CACHE", self.path("cache")).env_remove("RUST_BACKTRACE");
+        c.args(args)
+            .current_dir(self.dir.path())
+            .env("VOLGRASP_CACHE", self.path("cache"))
+            .env_remove("RUST_BACKTRACE");
         c
     }
 
@@ -111,6 +126,10 @@ pub fn finish(out: Output) -> Ran {
         stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
         stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
     };
-    assert!(!ran.stderr.contains("panicked"), "volgrasp panicked:\n{}", ran.stderr);
+    assert!(
+        !ran.stderr.contains("panicked"),
+        "volgrasp panicked:\n{}",
+        ran.stderr
+    );
     ran
 }

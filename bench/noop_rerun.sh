@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# No-op rerun of a 20-stage chain: volgrasp vs DVC, side by side on this machine.
+# Installs DVC into bench/.venv (not needed by CI). Usage: bash bench/noop_rerun.sh
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+cargo build --release -q
+[ -x bench/.venv/bin/dvc ] || { python3 -m venv bench/.venv && bench/.venv/bin/pip install -q "dvc==3.67.*" || bench/.venv/bin/pip install -q dvc; }
+work="$(mktemp -d)"
+trap 'rm -rf "$work"' EXIT
+
+# volgrasp: objects → split_1 → … → split_19 (20 stages, each reading the previous table).
+{
+  printf '[pipeline]\nname = "chain20"\n\n[stage.s0]\nkind = "objects"\nper_category = 1\nsegments = 6\n'
+  for i in $(seq 1 19); do printf '\n[stage.s%d]\nkind = "split"\nin = { objects = "s%d" }\n' "$i" $((i - 1)); done
+} > "$work/chain20.toml"
+"$root/target/release/volgrasp" run "$work/chain20.toml" --cache "$work/vg-cache" > /dev/null 2>&1
+
+# DVC: the same shape, each stage a trivial command reading the previous stage's output.
+mkdir "$work/dvc" && cd "$work/dvc" && git init -q && "$root/bench/.venv/bin/dvc" init -q
+{
+  echo "stages:"
+  echo "  s0:"; echo "    cmd: echo 0 > out0"; echo "    outs: [out0]"
+  for i in $(seq 1 19); do
+    echo "  s$i:"; echo "    cmd: cat out$((i - 1)) > out$i && echo $i >> out$i"; echo "    deps: [out$((i - 1))]"; echo "    outs: [out$i]"
+  done
+} > dvc.yaml
+"$root/bench/.venv/bin/dvc" repro -q > /dev/null
+
+measure() { # prints median wall ms and median CPU s of 11 runs of "$@"
+  python3 - "$@" <<'PY'
+import resource, subprocess, sys, time
+walls, cpus = [], []
+for _ in range(11):
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+    walls.append(time.perf_counter() - t)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+walls.sort(); cpus.sort()
+print(f"{walls[5]*1000:8.1f} ms wall  {cpus[5]:6.3f} s CPU")
+PY
+}
+echo "no-op rerun, 20-stage chain (median of 11):"
+printf '  volgrasp           '; measure "$root/target/release/volgrasp" run "$work/chain20.toml" --cache "$work/vg-cache"
+printf '  dvc repro          '; measure "$root/bench/.venv/bin/dvc" repro -q
+cd "$root"
+printf '  volgrasp paper.toml'; measure "$root/target/release/volgrasp" run pipelines/paper.toml --cache "${PAPER_CACHE:-cache}"
