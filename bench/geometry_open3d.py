@@ -1,6 +1,7 @@
 """Open3D on the inputs that `cargo bench -p volgrasp-geometry` wrote: the same 50k-triangle
 mesh, camera and grid. Single thread, median of 21 runs. Also checks agreement.
 
+    apt-get install libusb-1.0-0   # Open3D's wheel links it
     bench/.venv/bin/pip install open3d numpy
     cargo bench -p volgrasp-geometry && bench/.venv/bin/python bench/geometry_open3d.py
 """
