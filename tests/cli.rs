@@ -113,10 +113,18 @@ fn custom_stage_example_runs_from_a_pipeline_file() {
         .unwrap()
         .join("examples")
         .join("custom_stage");
-    assert!(
-        exe.exists(),
-        "build the examples first (cargo test builds them)"
-    );
+    if !exe.exists() {
+        // `cargo test` builds examples, but not every invocation of it does.
+        let built = std::process::Command::new(env!("CARGO"))
+            .args(["build", "--example", "custom_stage"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .status()
+            .unwrap();
+        assert!(
+            built.success() && exe.exists(),
+            "could not build the custom_stage example"
+        );
+    }
     let pipeline =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/custom_stage.toml");
     let run = common::finish(
