@@ -39,6 +39,19 @@ impl Diagnostic {
         }
     }
 
+    /// A diagnostic about a file as a whole (one that cannot be read): no line to show.
+    pub fn whole_file(file: &Path, message: impl Into<String>) -> Self {
+        Diagnostic {
+            message: message.into(),
+            file: file.display().to_string(),
+            line: 0,
+            column: 0,
+            source_line: String::new(),
+            width: 0,
+            help: None,
+        }
+    }
+
     pub fn help(mut self, help: impl Into<String>) -> Self {
         self.help = Some(help.into());
         self
@@ -77,7 +90,7 @@ impl fmt::Display for Diagnostic {
         let gutter = self.line.to_string().len();
         writeln!(f, "error: {}", self.message)?;
         if self.line == 0 {
-            // About the file as a whole (it could not be read): no line to show.
+            // Made by `whole_file`.
             write!(f, "{:gutter$}--> {}", "", self.file)?;
             if let Some(help) = &self.help {
                 write!(f, "\n{:gutter$} = help: {help}", "")?;

@@ -182,17 +182,10 @@ pub fn to_json(v: &toml::Value) -> serde_json::Value {
 impl PipelineFile {
     pub fn load(path: &Path) -> Result<Self, Errors> {
         let text = std::fs::read_to_string(path).map_err(|e| {
-            Errors(vec![Diagnostic {
-                message: format!("cannot read pipeline file: {e}"),
-                file: path.display().to_string(),
-                line: 0,
-                column: 0,
-                source_line: String::new(),
-                width: 0,
-                help: Some(
-                    "give the path of a pipeline .toml file, e.g. pipelines/quickstart.toml".into(),
-                ),
-            }])
+            Errors(vec![
+                Diagnostic::whole_file(path, format!("cannot read pipeline file: {e}"))
+                    .help("give the path of a pipeline .toml file, e.g. pipelines/quickstart.toml"),
+            ])
         })?;
         Self::parse(path, text)
     }
@@ -315,11 +308,7 @@ impl PipelineFile {
                         }
                     }
                 }
-                if decl.kind.is_empty()
-                    && !errors
-                        .iter()
-                        .any(|e: &Diagnostic| e.message.contains("`kind` must be"))
-                {
+                if !fields.contains_key("kind") {
                     errors.push(
                         diag(name_span, format!("stage `{stage_name}` has no `kind`"))
                             .help("add a line such as kind = \"scans\" (see `volgrasp kinds`)"),

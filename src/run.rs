@@ -498,6 +498,11 @@ pub fn run(
 
 /// Fresh or stale, per stage, and why; computes nothing.
 pub fn status(plan: &Plan, cache: &Cache) -> Report {
+    inspect(plan, cache).0
+}
+
+/// The status report, and the manifest of every fresh stage.
+fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
     let previous = cache.read_run(&plan.pipeline, plan.variant_label());
     let mut manifests: Vec<Option<Manifest>> = vec![None; plan.stages.len()];
     let mut stages = Vec::new();
@@ -550,11 +555,12 @@ pub fn status(plan: &Plan, cache: &Cache) -> Report {
         }
         stages.push(line);
     }
-    Report {
+    let report = Report {
         pipeline: plan.pipeline.clone(),
         variant: plan.variant_label().to_string(),
         stages,
-    }
+    };
+    (report, manifests)
 }
 
 /// The manifest of a stage whose outputs are in the cache for this plan, if fresh.
@@ -562,14 +568,7 @@ pub fn fresh_manifest(plan: &Plan, cache: &Cache, stage: &str) -> Result<Manifes
     let target = plan
         .index_of(stage)
         .ok_or_else(|| format!("no stage `{stage}` in this pipeline"))?;
-    let mut manifests: Vec<Option<Manifest>> = vec![None; plan.stages.len()];
-    for (i, s) in plan.stages.iter().enumerate().take(target + 1) {
-        if let Ok(Some((parts, _))) = key_parts(plan, s, &manifests) {
-            manifests[i] = cache
-                .manifest(&parts.key())
-                .filter(|m| cache.outputs_present(m));
-        }
-    }
+    let (_, mut manifests) = inspect(plan, cache);
     manifests[target].take().ok_or_else(|| {
         format!(
             "stage `{stage}` has no fresh outputs: run the pipeline first (`volgrasp run {}`)",

@@ -261,14 +261,14 @@ pub fn build(part: &str, rng: &mut ChaCha8Rng, segments: usize) -> Mesh {
         }
         "hex_bolt" => {
             let (d, length) = (u(0.012, 0.02), u(0.05, 0.1));
-            let head = hexagon(d * 0.85);
-            let mut m = star_prism(head, None, 0.0, d * 0.65, 6);
+            // Six outline samples at a constant radius: a regular hexagon.
+            let mut m = star_prism(|_| d * 0.85, None, 0.0, d * 0.65, 6);
             m.append(&cylinder(d / 2.0, -length, d * 0.2, s));
             along_axis(m, 0)
         }
         "hex_nut" => {
             let d = u(0.014, 0.03);
-            star_prism(hexagon(d * 0.85), Some(d / 2.0), 0.0, d * 0.8, 6)
+            star_prism(|_| d * 0.85, Some(d / 2.0), 0.0, d * 0.8, 6)
         }
         "cap_screw" => {
             let (d, length) = (u(0.01, 0.016), u(0.04, 0.08));
@@ -315,11 +315,6 @@ fn sphere(r: f64, segments: usize) -> Mesh {
         })
         .collect();
     revolve(&profile, false, segments.max(6) * 2)
-}
-
-/// The polar outline of a regular hexagon of circumradius `r`, for 6-segment prisms.
-fn hexagon(r: f64) -> impl Fn(f64) -> f64 {
-    move |_| r
 }
 
 #[cfg(test)]

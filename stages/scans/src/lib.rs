@@ -137,13 +137,9 @@ impl Stage for Scans {
             .map(|&(object, index)| {
                 ctx.check_cancelled()?;
                 let (id, _, mesh) = &objects[object];
-                let view = scan(mesh, &camera, p, azimuths[index], ctx, id, index);
+                let view = scan(mesh, &camera, p, azimuths[index], ctx, (id, object), index);
                 progress.advance(1);
-                Ok(View {
-                    object,
-                    index,
-                    ..view
-                })
+                Ok(view)
             })
             .collect::<Result<Vec<_>, StageError>>()?;
         let points: usize = views.iter().map(|v| v.points.len() / 3).sum();
@@ -167,7 +163,7 @@ fn scan(
     p: &ScansParams,
     azimuth: f64,
     ctx: &Context,
-    id: &str,
+    (id, object): (&str, usize),
     index: usize,
 ) -> View {
     let pose = arc_pose(p.distance_m, azimuth, p.elevation_deg);
@@ -189,7 +185,7 @@ fn scan(
         .flatten()
         .collect();
     View {
-        object: 0,
+        object,
         index,
         azimuth,
         pose: pose_matrix(&pose),
