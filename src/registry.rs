@@ -24,6 +24,8 @@ impl Registry {
             .with(volgrasp_voxels::Voxels)
             .with(volgrasp_voxels::Partials)
             .with(volgrasp_dataset::Split)
+            .with(volgrasp_affordance::Kb)
+            .with(volgrasp_affordance::Retrieve)
     }
 
     /// Adds a stage kind; a kind of the same name is replaced.

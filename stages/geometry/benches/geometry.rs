@@ -24,6 +24,11 @@ fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
+    // `cargo test --all-targets` runs benches once without `--bench`: skip the timing then.
+    if !std::env::args().any(|a| a == "--bench") {
+        println!("benchmark skipped (run it with cargo bench)");
+        return;
+    }
     // 2 × 250 × 100 = 50,000 triangles; 0.32 m across, the frame at 1.6 m with 12° is 0.34 m.
     let mesh = torus(0.12, 0.04, 250, 100);
     let camera = Camera::from_fov(512, 512, 12.0);

@@ -106,6 +106,14 @@ impl VoxelGrid {
             .sum()
     }
 
+    /// Adds the voxels of `other` (sizes must match).
+    pub fn union_with(&mut self, other: &VoxelGrid) {
+        assert_eq!(self.size, other.size, "grids of different sizes");
+        for (a, b) in self.words.iter_mut().zip(&other.words) {
+            *a |= b;
+        }
+    }
+
     /// Voxels occupied in either grid.
     pub fn union_count(&self, other: &VoxelGrid) -> usize {
         assert_eq!(self.size, other.size, "grids of different sizes");

@@ -133,6 +133,7 @@ impl Stage for Voxels {
             .iter()
             .map(|(s, g, _)| g.count() as f64 * s.voxel_cm3())
             .collect();
+        let specs: Vec<GridSpec> = results.iter().map(|r| r.0).collect();
         let table = TableBuilder::new()
             .column(
                 "object_id",
@@ -142,26 +143,7 @@ impl Stage for Voxels {
                 "category",
                 StringArray::from_iter_values(objects.iter().map(|o| &o.1)),
             )
-            .column(
-                "size",
-                UInt32Array::from(vec![p.size as u32; objects.len()]),
-            )
-            .column(
-                "origin_x",
-                Float64Array::from_iter_values(results.iter().map(|r| r.0.origin[0])),
-            )
-            .column(
-                "origin_y",
-                Float64Array::from_iter_values(results.iter().map(|r| r.0.origin[1])),
-            )
-            .column(
-                "origin_z",
-                Float64Array::from_iter_values(results.iter().map(|r| r.0.origin[2])),
-            )
-            .column(
-                "voxel_m",
-                Float64Array::from_iter_values(results.iter().map(|r| r.0.voxel)),
-            )
+            .grid_boxes(&specs)
             .column(
                 "grid",
                 BinaryArray::from_iter_values(results.iter().map(|r| r.1.to_bytes())),
@@ -183,6 +165,25 @@ impl Stage for Voxels {
             p.size
         );
         Ok(Outputs::new().with("grids", table).summary(summary))
+    }
+}
+
+/// The columns that say where each row's grid sits: `size`, `origin_x/y/z`, `voxel_m`.
+trait GridBoxColumns {
+    fn grid_boxes(self, specs: &[GridSpec]) -> Self;
+}
+
+impl GridBoxColumns for TableBuilder {
+    fn grid_boxes(self, specs: &[GridSpec]) -> Self {
+        let each = |f: fn(&GridSpec) -> f64| Float64Array::from_iter_values(specs.iter().map(f));
+        self.column(
+            "size",
+            UInt32Array::from_iter_values(specs.iter().map(|s| s.size as u32)),
+        )
+        .column("origin_x", each(|s| s.origin[0]))
+        .column("origin_y", each(|s| s.origin[1]))
+        .column("origin_z", each(|s| s.origin[2]))
+        .column("voxel_m", each(|s| s.voxel))
     }
 }
 
@@ -223,7 +224,7 @@ pub struct Partials;
 impl Stage for Partials {
     type Params = PartialsParams;
     const KIND: &'static str = "partials";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Each view's back-projected points as an occupancy grid (a voxel is occupied when a point falls in it) on the same box as the object's solid grid: the network's input X_i.";
     const INPUTS: &'static [Slot] = &[
         Slot {
@@ -237,7 +238,7 @@ impl Stage for Partials {
     ];
     const OUTPUTS: &'static [Slot] = &[Slot {
         name: "grids",
-        doc: "object_id, category, view, size, grid (bit-packed), occupied",
+        doc: "object_id, category, view, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied",
     }];
 
     fn run(
@@ -251,7 +252,7 @@ impl Stage for Partials {
         let ids = column::<StringArray>(scans, "object_id")?;
         let points = column::<ListArray>(scans, "points")?;
         let progress = ctx.progress("views", scans.num_rows() as u64);
-        let grids: Vec<VoxelGrid> = (0..scans.num_rows())
+        let grids: Vec<(GridSpec, VoxelGrid)> = (0..scans.num_rows())
             .into_par_iter()
             .map(|row| {
                 ctx.check_cancelled()?;
@@ -261,10 +262,10 @@ impl Stage for Partials {
                 let xyz = list_values::<Float32Type>(points, row)?;
                 let grid = voxelize::points(xyz.chunks_exact(3).map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]), spec);
                 progress.advance(1);
-                Ok(grid)
+                Ok((*spec, grid))
             })
             .collect::<Result<_, StageError>>()?;
-        let size = grids.first().map_or(0, |g| g.size() as u32);
+        let (specs, grids): (Vec<GridSpec>, Vec<VoxelGrid>) = grids.into_iter().unzip();
         let mean =
             grids.iter().map(|g| g.count()).sum::<usize>() as f64 / grids.len().max(1) as f64;
         let table = TableBuilder::new()
@@ -274,7 +275,7 @@ impl Stage for Partials {
                 column::<StringArray>(scans, "category")?.clone(),
             )
             .column("view", column::<UInt32Array>(scans, "view")?.clone())
-            .column("size", UInt32Array::from(vec![size; grids.len()]))
+            .grid_boxes(&specs)
             .column(
                 "grid",
                 BinaryArray::from_iter_values(grids.iter().map(|g| g.to_bytes())),
