@@ -23,6 +23,7 @@ impl Registry {
             .with(volgrasp_scans::Scans)
             .with(volgrasp_voxels::Voxels)
             .with(volgrasp_voxels::Partials)
+            .with(volgrasp_voxels::GridChamfer)
             .with(volgrasp_dataset::Split)
             .with(volgrasp_affordance::Kb)
             .with(volgrasp_affordance::Retrieve)

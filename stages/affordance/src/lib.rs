@@ -19,7 +19,7 @@ use volgrasp_api::{
 use volgrasp_geometry::align::align;
 use volgrasp_geometry::camera::pose_matrix;
 use volgrasp_geometry::cloud::{Indexed, chamfer_bounded, sample_grid_surface, sample_surface};
-use volgrasp_geometry::{Mesh, Vec3, VoxelGrid};
+use volgrasp_geometry::{Mesh, Vec3};
 use volgrasp_objects::Source;
 
 use crate::affordpose::Interaction;
@@ -440,33 +440,19 @@ struct Query {
     cloud: Indexed,
 }
 
-/// The grids of `table` (a `voxels` or `partials` output), one query per object: the
-/// union of its rows, so several partial views of an object form one query.
+/// One query per object of `table` (a `voxels` or `partials` output, or a
+/// reconstruction): the union of its rows, so several partial views form one query.
 fn queries(table: &RecordBatch, points: usize, ctx: &Context) -> Result<Vec<Query>, StageError> {
-    let ids = column::<StringArray>(table, "object_id")?;
-    let categories = column::<StringArray>(table, "category")?;
-    let specs = volgrasp_voxels::grid_specs(table)?;
-    let mut grids: BTreeMap<&str, (String, VoxelGrid)> = BTreeMap::new();
-    for row in 0..table.num_rows() {
-        let grid = volgrasp_voxels::read_grid(table, row)?;
-        match grids.get_mut(ids.value(row)) {
-            Some((_, union)) => union.union_with(&grid),
-            None => {
-                grids.insert(ids.value(row), (categories.value(row).to_string(), grid));
-            }
-        }
-    }
-    Ok(grids
+    Ok(volgrasp_voxels::grids_by_object(table)?
         .into_iter()
-        .filter_map(|(id, (category, grid))| {
-            let cloud =
-                sample_grid_surface(&grid, &specs[id], points, &mut ctx.rng(&[id.as_bytes()]));
+        .filter_map(|(id, (category, spec, grid))| {
+            let cloud = sample_grid_surface(&grid, &spec, points, &mut ctx.rng(&[id.as_bytes()]));
             if cloud.is_empty() {
                 ctx.warn(&format!("query `{id}` has an empty grid and is left out"));
                 return None;
             }
             Some(Query {
-                id: id.to_string(),
+                id,
                 category,
                 cloud: Indexed::new(cloud),
             })

@@ -291,3 +291,136 @@ impl Stage for Partials {
         )))
     }
 }
+
+/// The grids of a `voxels` or `partials` table united per object (so the partial views of
+/// an object form one grid): object id → (category, grid box, grid), sorted by id.
+pub fn grids_by_object(
+    table: &RecordBatch,
+) -> Result<std::collections::BTreeMap<String, (String, GridSpec, VoxelGrid)>, StageError> {
+    let ids = column::<StringArray>(table, "object_id")?;
+    let categories = column::<StringArray>(table, "category")?;
+    let specs = grid_specs(table)?;
+    let mut out: std::collections::BTreeMap<String, (String, GridSpec, VoxelGrid)> =
+        std::collections::BTreeMap::new();
+    for row in 0..table.num_rows() {
+        let grid = read_grid(table, row)?;
+        match out.get_mut(ids.value(row)) {
+            Some((_, _, union)) => union.union_with(&grid),
+            None => {
+                let id = ids.value(row).to_string();
+                out.insert(
+                    id.clone(),
+                    (categories.value(row).to_string(), specs[&id], grid),
+                );
+            }
+        }
+    }
+    Ok(out)
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GridChamferParams {
+    /// Points sampled from each grid's surface voxels (default 2048).
+    pub points: usize,
+}
+
+impl Default for GridChamferParams {
+    fn default() -> Self {
+        GridChamferParams { points: 2048 }
+    }
+}
+
+/// A reconstruction metric beside IoU: the Chamfer distance between predicted and true
+/// grids, from points on their surface voxels.
+pub struct GridChamfer;
+
+impl Stage for GridChamfer {
+    type Params = GridChamferParams;
+    const KIND: &'static str = "grid_chamfer";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Chamfer distance (eq. 6: sums of squared nearest-neighbour distances both ways) between each object's predicted and true grids, from `points` samples inside their surface voxels (occupied voxels with an empty face neighbour). Rows of one object in `predicted` (partial views) are united.";
+    const INPUTS: &'static [Slot] = &[
+        Slot {
+            name: "predicted",
+            doc: "a grids table: partials, a reconstruction",
+        },
+        Slot {
+            name: "truth",
+            doc: "the `grids` table of a `voxels` stage",
+        },
+    ];
+    const OUTPUTS: &'static [Slot] = &[Slot {
+        name: "distances",
+        doc: "object_id, category, chamfer (m², sum over both directions), rms_mm (root mean squared nearest-neighbour distance)",
+    }];
+
+    fn validate(&self, p: &GridChamferParams) -> Result<(), ParamError> {
+        if p.points < 16 {
+            return Err(ParamError::new("points", "needs at least 16 points"));
+        }
+        Ok(())
+    }
+
+    fn run(
+        &self,
+        p: &GridChamferParams,
+        inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError> {
+        use volgrasp_geometry::cloud::{Indexed, chamfer, sample_grid_surface};
+        let predicted = grids_by_object(inputs.get("predicted")?)?;
+        let truth = grids_by_object(inputs.get("truth")?)?;
+        let mut rows = Vec::new();
+        for (id, (category, spec, grid)) in &predicted {
+            let Some((_, true_spec, true_grid)) = truth.get(id) else {
+                return Err(StageError::msg(format!(
+                    "object `{id}` has a prediction but no true grid"
+                )));
+            };
+            let cloud = |g: &VoxelGrid, s: &GridSpec, tag: &[u8]| {
+                sample_grid_surface(g, s, p.points, &mut ctx.rng(&[id.as_bytes(), tag]))
+            };
+            let (a, b) = (
+                cloud(grid, spec, b"predicted"),
+                cloud(true_grid, true_spec, b"truth"),
+            );
+            if a.is_empty() || b.is_empty() {
+                ctx.warn(&format!(
+                    "`{id}`: an empty grid has no Chamfer distance; left out"
+                ));
+                continue;
+            }
+            let d = chamfer(&Indexed::new(a), &Indexed::new(b));
+            rows.push((
+                id.clone(),
+                category.clone(),
+                d,
+                (d / (2 * p.points) as f64).sqrt() * 1e3,
+            ));
+        }
+        let mean = rows.iter().map(|r| r.3).sum::<f64>() / rows.len().max(1) as f64;
+        let table = TableBuilder::new()
+            .column(
+                "object_id",
+                StringArray::from_iter_values(rows.iter().map(|r| &r.0)),
+            )
+            .column(
+                "category",
+                StringArray::from_iter_values(rows.iter().map(|r| &r.1)),
+            )
+            .column(
+                "chamfer",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.2)),
+            )
+            .column(
+                "rms_mm",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.3)),
+            )
+            .build()?;
+        Ok(Outputs::new().with("distances", table).summary(format!(
+            "{} objects, mean RMS surface distance {mean:.1} mm",
+            rows.len()
+        )))
+    }
+}

@@ -1,0 +1,136 @@
+//! The knowledge base and retrieval, end to end: held-out objects, rescanned from a few
+//! partial views, retrieve objects of their own class far above chance.
+
+mod common;
+
+use common::Project;
+
+const PIPELINE: &str = r#"
+[pipeline]
+name = "retrieval"
+seed = 11
+
+[stage.kb]
+kind = "kb"
+per_class = 3
+segments = 16
+points = 512
+holdout = 0.34
+
+[stage.scans]
+kind = "scans"
+in = { objects = "kb.queries" }
+views = 4
+resolution = [64, 64]
+elevation_deg = 30.0
+
+[stage.voxels]
+kind = "voxels"
+in = { objects = "kb.queries" }
+
+[stage.partials]
+kind = "partials"
+in = { scans = "scans", voxels = "voxels" }
+
+[stage.retrieve]
+kind = "retrieve"
+in = { queries = "partials", kb = "kb", grasps = "kb.grasps" }
+points = 512
+icp_iterations = 5
+"#;
+
+#[test]
+fn held_out_rescanned_objects_retrieve_their_class() {
+    let p = Project::new();
+    p.write("p.toml", PIPELINE);
+    let run = p.run(&["run", "p.toml"]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let accuracy = p.run(&[
+        "show", "p.toml", "retrieve", "--output", "accuracy", "--format", "json",
+    ]);
+    let rows: serde_json::Value = serde_json::from_str(&accuracy.stdout).unwrap();
+    let all = rows
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["class"] == "all")
+        .expect("a pooled row");
+    let (top1, chance) = (
+        all["top1"].as_f64().unwrap(),
+        all["chance_top1"].as_f64().unwrap(),
+    );
+    assert_eq!(all["queries"], 10);
+    assert!(
+        top1 >= 3.0 * chance && top1 >= 0.5,
+        "top-1 {top1} against chance {chance}"
+    );
+
+    let matches = p.run(&["show", "p.toml", "retrieve", "--format", "json"]);
+    let rows: serde_json::Value = serde_json::from_str(&matches.stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert!(
+        rows.iter()
+            .all(|r| r["chamfer"].as_f64().unwrap() > 0.0
+                && r["palm"].as_array().unwrap().len() == 16)
+    );
+    // Only knowledge-base objects that offer a task are candidates for it.
+    let press: Vec<&str> = rows
+        .iter()
+        .filter(|r| r["task"] == "press")
+        .map(|r| r["kb_class"].as_str().unwrap())
+        .collect();
+    assert!(
+        !press.is_empty()
+            && press
+                .iter()
+                .all(|c| ["scissors", "spray", "drill"].contains(c)),
+        "{press:?}"
+    );
+}
+
+#[test]
+fn a_user_download_is_read_with_its_broken_files_reported() {
+    let p = Project::new();
+    let good = r#"{"rhand_mesh": ["v 0 0 0\n"], "dofs": [0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0], "rhand_trans": [0, 0, 50], "rhand_quat": [1, 0, 0, 0],
+        "object_mesh": ["v 0 0 0 4\n", "v 0.1 0 0 4\n", "v 0 0.1 0 4\n", "v 0 0 0.1 4\n", "f 1 3 2\n", "f 1 2 4\n", "f 1 4 3\n", "f 2 3 4\n"],
+        "trans_obj": [0,0,0], "quat_obj": [1,0,0,0], "afford_name": "Lift", "class_name": "box"}"#;
+    for k in 0..3 {
+        p.write(&format!("dl/AffordPose/box/b{k}/b{k}_Lift/1.json"), good);
+    }
+    p.write("dl/AffordPose/box/b0/b0_Lift/2.json", "{\"rhand_mesh\": [");
+    p.write(
+        "p.toml",
+        "[stage.kb]\nkind = \"kb\"\nsource = { dir = \"dl\" }\nholdout = 0.0\n",
+    );
+    let run = p.run(&["run", "p.toml"]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    assert!(
+        run.stderr.contains("b0_Lift/2.json") && run.stderr.contains("not valid JSON"),
+        "{}",
+        run.stderr
+    );
+    assert!(
+        run.stdout
+            .contains("3 objects in 1 classes indexed with 3 grasps")
+            && run.stdout.contains("1 files skipped"),
+        "{}",
+        run.stdout
+    );
+    p.write(
+        "p.toml",
+        "[stage.kb]\nkind = \"kb\"\nsource = { dir = \"dl\" }\nholdout = 0.0\nstrict = true\n",
+    );
+    let strict = p.run(&["run", "p.toml"]);
+    assert_ne!(strict.code, 0);
+    assert!(strict.stderr.contains("2.json"), "{}", strict.stderr);
+    p.write(
+        "p.toml",
+        "[stage.kb]\nkind = \"kb\"\nsource = { dir = \"nowhere\" }\n",
+    );
+    let missing = p.run(&["run", "p.toml"]);
+    assert!(
+        missing.stderr.contains("nowhere") && missing.stderr.contains("<object_id>_<Affordance>"),
+        "{}",
+        missing.stderr
+    );
+}
