@@ -108,4 +108,69 @@ fn main() {
         classes[full % classes.len()],
         classes[full_a % classes.len()]
     );
+    let (_, par_s) = timed(|| {
+        use rayon::prelude::*;
+        kb.par_iter()
+            .map(|c| {
+                match_one(&query, c, Alignment::None, 10, f64::INFINITY)
+                    .unwrap()
+                    .1
+            })
+            .collect::<Vec<_>>()
+    });
+    println!(
+        "no alignment, all distances, {} threads: {:8.1} ms",
+        rayon::current_num_threads(),
+        par_s * 1e3
+    );
+    indexing();
+}
+
+/// Indexing: writing and reading back the built-in knowledge base and sampling its clouds,
+/// and parsing the official sample file to estimate the full AffordPose set.
+fn indexing() {
+    use volgrasp_affordance::affordpose;
+    for per_class in [4, 50] {
+        let dir = tempfile::tempdir().unwrap();
+        let (_, write_s) = timed(|| {
+            household::write(dir.path(), per_class, 32, |id| {
+                ChaCha8Rng::seed_from_u64(id.len() as u64)
+            })
+            .unwrap()
+        });
+        let (dataset, load_s) = timed(|| affordpose::load(dir.path(), true).unwrap());
+        let (_, sample_s) = timed(|| {
+            for i in &dataset.interactions {
+                let mut rng = ChaCha8Rng::seed_from_u64(1);
+                Indexed::new(sample_surface(&i.object, POINTS, &mut rng));
+            }
+        });
+        println!(
+            "built-in kb, {} objects / {} interactions: write {:.0} ms, load {:.0} ms, sample+index {:.0} ms",
+            per_class * household::CLASSES.len(),
+            dataset.interactions.len(),
+            write_s * 1e3,
+            load_s * 1e3,
+            sample_s * 1e3
+        );
+    }
+    if let Some(sample) = std::env::var_os("VOLGRASP_AFFORDPOSE_SAMPLE") {
+        let (dataset, load_s) =
+            timed(|| affordpose::load(std::path::Path::new(&sample), true).unwrap());
+        let i = &dataset.interactions[0];
+        let (_, sample_s) = timed(|| {
+            Indexed::new(sample_surface(
+                &i.object,
+                POINTS,
+                &mut ChaCha8Rng::seed_from_u64(1),
+            ))
+        });
+        println!(
+            "official sample ({} object triangles): parse {:.1} ms, sample+index {:.1} ms; full AffordPose (26,712 files, 641 objects) ~ {:.0} s on one core",
+            i.object.triangles.len(),
+            load_s * 1e3,
+            sample_s * 1e3,
+            26_712.0 * load_s + 641.0 * sample_s
+        );
+    }
 }

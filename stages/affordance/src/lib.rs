@@ -896,6 +896,28 @@ mod tests {
     }
 
     #[test]
+    fn a_scaled_transfer_moves_the_palm_but_does_not_scale_its_rotation() {
+        let palm = pose_matrix(&Isometry3::new(
+            Vector3::new(0.1, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, 1.0),
+        ));
+        let t = Isometry3::new(
+            Vector3::new(0.0, 0.5, 0.0),
+            Vector3::new(0.0, 0.0, std::f64::consts::FRAC_PI_2),
+        );
+        let out = transfer(&palm, &t, 2.0);
+        // (0.1, 0, 0) scaled to (0.2, 0, 0), turned 90° about z to (0, 0.2, 0), moved by 0.5 in y.
+        assert!(
+            (out[3]).abs() < 1e-12 && (out[7] - 0.7).abs() < 1e-12 && out[11].abs() < 1e-12,
+            "{out:?}"
+        );
+        let r = nalgebra::Matrix3::new(
+            out[0], out[1], out[2], out[4], out[5], out[6], out[8], out[9], out[10],
+        );
+        assert!((r.determinant() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
     fn chance_of_a_hit_in_the_top_k() {
         assert!((chance_in_top(1, 3, 30) - 0.1).abs() < 1e-12);
         assert!((chance_in_top(5, 1, 10) - 0.5).abs() < 1e-12);
