@@ -39,14 +39,8 @@ impl Stage for VolumeStats {
     const KIND: &'static str = "volume_stats";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Mean and largest solid volume per category.";
-    const INPUTS: &'static [Slot] = &[Slot {
-        name: "voxels",
-        doc: "the `grids` table of a `voxels` stage",
-    }];
-    const OUTPUTS: &'static [Slot] = &[Slot {
-        name: "stats",
-        doc: "category, objects, mean_cm3, max_cm3",
-    }];
+    const INPUTS: &'static [Slot] = &[Slot::new("voxels", "the `grids` table of a `voxels` stage")];
+    const OUTPUTS: &'static [Slot] = &[Slot::new("stats", "category, objects, mean_cm3, max_cm3")];
 
     fn validate(&self, p: &VolumeStatsParams) -> Result<(), ParamError> {
         if p.min_volume_cm3 < 0.0 {

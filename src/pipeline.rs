@@ -37,6 +37,25 @@ pub struct InputDecl {
     pub output: Option<String>,
     pub span: Span,
     pub slot_span: Span,
+    /// Written as one element of a list (`x = ["a", "b"]`).
+    pub listed: bool,
+}
+
+impl InputDecl {
+    fn new(slot: &str, reference: &str, span: Span, slot_span: Span, listed: bool) -> Self {
+        let (stage, output) = match reference.split_once('.') {
+            Some((s, o)) => (s.to_string(), Some(o.to_string())),
+            None => (reference.to_string(), None),
+        };
+        InputDecl {
+            slot: slot.to_string(),
+            stage,
+            output,
+            span,
+            slot_span,
+            listed,
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -290,12 +309,11 @@ impl PipelineFile {
                                 for (slot, reference) in inputs {
                                     let (slot_span, ref_span) = spans_of(in_table, slot).unwrap_or_default();
                                     match reference {
-                                        toml::Value::String(r) => {
-                                            let (stage, output) = match r.split_once('.') {
-                                                Some((s, o)) => (s.to_string(), Some(o.to_string())),
-                                                None => (r.clone(), None),
-                                            };
-                                            decl.inputs.push(InputDecl { slot: slot.clone(), stage, output, span: ref_span, slot_span });
+                                        toml::Value::String(r) => decl.inputs.push(InputDecl::new(slot, r, ref_span, slot_span, false)),
+                                        toml::Value::Array(list) if list.iter().all(|v| v.is_str()) => {
+                                            for r in list.iter().filter_map(|v| v.as_str()) {
+                                                decl.inputs.push(InputDecl::new(slot, r, ref_span.clone(), slot_span.clone(), true));
+                                            }
                                         }
                                         v => errors.push(diag(ref_span, format!("input `{slot}` must name a stage as \"stage\" or \"stage.output\", not {}", type_name(v)))),
                                     }
@@ -573,6 +591,20 @@ impl PipelineFile {
                     } else {
                         d.suggest(&input.slot, slots.iter().copied())
                     });
+                    continue;
+                }
+                let many = kind.inputs().iter().any(|s| s.name == input.slot && s.many);
+                if input.listed && !many {
+                    errors.push(
+                        self.diag(
+                            input.span.clone(),
+                            format!(
+                                "input `{}` of kind `{}` takes one table, not a list",
+                                input.slot, decl.kind
+                            ),
+                        )
+                        .help(format!("write {} = \"STAGE\"", input.slot)),
+                    );
                     continue;
                 }
                 let Some(from) = self.stages.iter().position(|s| s.name == input.stage) else {

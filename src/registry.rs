@@ -25,6 +25,9 @@ impl Registry {
             .with(volgrasp_voxels::Partials)
             .with(volgrasp_voxels::GridChamfer)
             .with(volgrasp_dataset::Split)
+            .with(volgrasp_reconstruction::PartialInput)
+            .with(volgrasp_reconstruction::SpaceCarving)
+            .with(volgrasp_reconstruction::Metrics)
             .with(volgrasp_affordance::Kb)
             .with(volgrasp_affordance::Retrieve)
     }

@@ -155,6 +155,29 @@ enum Outcome {
     Cancelled,
 }
 
+/// The name each input has in keys and manifests: its slot, or `slot[i]` for the i-th
+/// table of a slot that takes many.
+fn input_labels(stage: &PlannedStage) -> Vec<String> {
+    stage
+        .inputs
+        .iter()
+        .enumerate()
+        .map(|(n, (slot, ..))| {
+            let many = stage
+                .stage
+                .inputs()
+                .iter()
+                .any(|s| s.name == slot && s.many);
+            let position = stage.inputs[..n].iter().filter(|(s, ..)| s == slot).count();
+            if many {
+                format!("{slot}[{position}]")
+            } else {
+                slot.clone()
+            }
+        })
+        .collect()
+}
+
 fn key_parts(
     plan: &Plan,
     stage: &PlannedStage,
@@ -162,7 +185,7 @@ fn key_parts(
 ) -> Result<Option<(KeyParts, BTreeMap<String, InputRef>)>, String> {
     let mut inputs = BTreeMap::new();
     let mut refs = BTreeMap::new();
-    for (slot, from, output) in &stage.inputs {
+    for (slot, (_, from, output)) in input_labels(stage).iter().zip(&stage.inputs) {
         let Some(m) = &upstream[*from] else {
             return Ok(None);
         };
@@ -276,8 +299,8 @@ fn execute(
     }
 
     let mut inputs = Inputs::new();
-    for (slot, from, output) in &stage.inputs {
-        let hash = &refs[slot].hash;
+    for (label, (slot, from, output)) in input_labels(stage).iter().zip(&stage.inputs) {
+        let hash = &refs[label].hash;
         match cache.read_artifact(hash) {
             Ok(table) => inputs.insert(slot, table),
             Err(e @ (CacheError::Corrupt { .. } | CacheError::Missing { .. })) => {

@@ -95,22 +95,22 @@ impl Stage for Kb {
     const DOC: &'static str = "The AffordPose knowledge base: interactions read from the published layout (the built-in household set is written in that format and read back by the same loader), regrouped into the tasks handle_grasp, wrap_grasp, lift and press, with area-uniform surface samples per object and part.";
     const INPUTS: &'static [Slot] = &[];
     const OUTPUTS: &'static [Slot] = &[
-        Slot {
-            name: "objects",
-            doc: "object_id, class, points (flat xyz, m), tasks: the indexed objects",
-        },
-        Slot {
-            name: "grasps",
-            doc: "object_id, class, affordance, task, palm (4x4 object frame, row-major), approach, dofs, contacts (hand vertices within 1 cm of the object)",
-        },
-        Slot {
-            name: "parts",
-            doc: "object_id, label, affordance, points: each labelled part's surface samples",
-        },
-        Slot {
-            name: "queries",
-            doc: "the held-out objects as a meshes table (object_id, category = class, vertices, triangles), to scan and retrieve",
-        },
+        Slot::new(
+            "objects",
+            "object_id, class, points (flat xyz, m), tasks: the indexed objects",
+        ),
+        Slot::new(
+            "grasps",
+            "object_id, class, affordance, task, palm (4x4 object frame, row-major), approach, dofs, contacts (hand vertices within 1 cm of the object)",
+        ),
+        Slot::new(
+            "parts",
+            "object_id, label, affordance, points: each labelled part's surface samples",
+        ),
+        Slot::new(
+            "queries",
+            "the held-out objects as a meshes table (object_id, category = class, vertices, triangles), to scan and retrieve",
+        ),
     ];
 
     fn validate(&self, p: &KbParams) -> Result<(), ParamError> {
@@ -493,28 +493,22 @@ impl Stage for Retrieve {
     const VERSION: u32 = 1;
     const DOC: &'static str = "For each query object (any voxel grids: ground truth, partial views, reconstructions) and task, the Chamfer distance of eq. 6 (sums of squared nearest-neighbour distances both ways) to every knowledge-base object offering that task, after rigid alignment; the top-k with the grasp carried into the query's frame. Queries whose category is a knowledge-base class also give retrieval accuracy.";
     const INPUTS: &'static [Slot] = &[
-        Slot {
-            name: "queries",
-            doc: "a grids table (`voxels`, `partials`, or a reconstruction); rows of one object are united",
-        },
-        Slot {
-            name: "kb",
-            doc: "the `objects` output of a `kb` stage",
-        },
-        Slot {
-            name: "grasps",
-            doc: "the `grasps` output of the same `kb` stage",
-        },
+        Slot::new(
+            "queries",
+            "a grids table (`voxels`, `partials`, or a reconstruction); rows of one object are united",
+        ),
+        Slot::new("kb", "the `objects` output of a `kb` stage"),
+        Slot::new("grasps", "the `grasps` output of the same `kb` stage"),
     ];
     const OUTPUTS: &'static [Slot] = &[
-        Slot {
-            name: "matches",
-            doc: "query_id, query_category, task, rank, kb_object, kb_class, chamfer (m², eq. 6), scale (kb cloud scale factor; 1 for metric), transform (scaled kb to query, 4x4), palm (transferred, 4x4), dofs",
-        },
-        Slot {
-            name: "accuracy",
-            doc: "class, queries, top1, top5, chance_top1, chance_top5 (queries whose category is a kb class; `all` pools them)",
-        },
+        Slot::new(
+            "matches",
+            "query_id, query_category, task, rank, kb_object, kb_class, chamfer (m², eq. 6), scale (kb cloud scale factor; 1 for metric), transform (scaled kb to query, 4x4), palm (transferred, 4x4), dofs",
+        ),
+        Slot::new(
+            "accuracy",
+            "class, queries, top1, top5, chance_top1, chance_top5 (queries whose category is a kb class; `all` pools them)",
+        ),
     ];
 
     fn validate(&self, p: &RetrieveParams) -> Result<(), ParamError> {

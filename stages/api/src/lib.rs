@@ -22,6 +22,27 @@ use serde::{Serialize, de::DeserializeOwned};
 pub struct Slot {
     pub name: &'static str,
     pub doc: &'static str,
+    /// An input that takes a list of tables (`in = { x = ["a", "b"] }`), in order.
+    pub many: bool,
+}
+
+impl Slot {
+    pub const fn new(name: &'static str, doc: &'static str) -> Self {
+        Slot {
+            name,
+            doc,
+            many: false,
+        }
+    }
+
+    /// An input slot fed by any number of tables, read with [`Inputs::get_all`].
+    pub const fn many(name: &'static str, doc: &'static str) -> Self {
+        Slot {
+            name,
+            doc,
+            many: true,
+        }
+    }
 }
 
 /// Why a stage could not produce its outputs.

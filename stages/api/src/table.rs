@@ -6,10 +6,10 @@ use arrow_schema::{Field, Schema};
 
 use crate::StageError;
 
-/// The tables a stage receives, by input slot name.
+/// The tables a stage receives, by input slot name (a list for slots that take many).
 #[derive(Default)]
 pub struct Inputs {
-    tables: BTreeMap<String, RecordBatch>,
+    tables: BTreeMap<String, Vec<RecordBatch>>,
 }
 
 impl Inputs {
@@ -18,18 +18,26 @@ impl Inputs {
     }
 
     pub fn with(mut self, slot: &str, table: RecordBatch) -> Self {
-        self.tables.insert(slot.to_string(), table);
+        self.insert(slot, table);
         self
     }
 
+    /// Adds a table to `slot` (after those already there).
     pub fn insert(&mut self, slot: &str, table: RecordBatch) {
-        self.tables.insert(slot.to_string(), table);
+        self.tables.entry(slot.to_string()).or_default().push(table);
     }
 
+    /// The table of a single-table slot.
     pub fn get(&self, slot: &str) -> Result<&RecordBatch, StageError> {
         self.tables
             .get(slot)
+            .and_then(|t| t.first())
             .ok_or_else(|| StageError::msg(format!("input `{slot}` was not connected")))
+    }
+
+    /// The tables of a slot that takes many, in the order the pipeline lists them.
+    pub fn get_all(&self, slot: &str) -> &[RecordBatch] {
+        self.tables.get(slot).map_or(&[], Vec::as_slice)
     }
 }
 

@@ -36,14 +36,14 @@ impl Stage for Split {
     const KIND: &'static str = "split";
     const VERSION: u32 = 1;
     const DOC: &'static str = "A seeded train/test split by object within each category (round(n * test_fraction) test objects, at least one when n >= 2), and whole unseen categories.";
-    const INPUTS: &'static [Slot] = &[Slot {
-        name: "objects",
-        doc: "any table with object_id and category columns",
-    }];
-    const OUTPUTS: &'static [Slot] = &[Slot {
-        name: "split",
-        doc: "object_id, category, split (train, test or unseen)",
-    }];
+    const INPUTS: &'static [Slot] = &[Slot::new(
+        "objects",
+        "any table with object_id and category columns",
+    )];
+    const OUTPUTS: &'static [Slot] = &[Slot::new(
+        "split",
+        "object_id, category, split (train, test or unseen)",
+    )];
 
     fn validate(&self, p: &SplitParams) -> Result<(), ParamError> {
         if !(0.0..=1.0).contains(&p.test_fraction) {

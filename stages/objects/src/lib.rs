@@ -76,10 +76,10 @@ impl Stage for Objects {
     const VERSION: u32 = 1;
     const DOC: &'static str = "Object meshes in metres: the built-in catalogue of CAD-like parts in six categories, or a folder of OBJ/STL/PLY/OFF files whose subfolder names are the categories. Junk in files (non-finite vertices, degenerate or duplicate faces) is repaired and counted.";
     const INPUTS: &'static [Slot] = &[];
-    const OUTPUTS: &'static [Slot] = &[Slot {
-        name: "meshes",
-        doc: "object_id, category, source, vertices (flat xyz, m), triangles (flat indices), volume_m3, repair counts",
-    }];
+    const OUTPUTS: &'static [Slot] = &[Slot::new(
+        "meshes",
+        "object_id, category, source, vertices (flat xyz, m), triangles (flat indices), volume_m3, repair counts",
+    )];
 
     fn validate(&self, p: &ObjectsParams) -> Result<(), ParamError> {
         if let Source::Named(name) = &p.source

@@ -57,14 +57,14 @@ impl Stage for Voxels {
     const KIND: &'static str = "voxels";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Exact solid voxelization of each mesh (interior filled, nonzero winding rule, so overlapping parts count once): a voxel is occupied when its centre is inside. Also each object's solid volume in cm3.";
-    const INPUTS: &'static [Slot] = &[Slot {
-        name: "objects",
-        doc: "the `meshes` table of an `objects` stage",
-    }];
-    const OUTPUTS: &'static [Slot] = &[Slot {
-        name: "grids",
-        doc: "object_id, category, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied, volume_cm3, clipped",
-    }];
+    const INPUTS: &'static [Slot] = &[Slot::new(
+        "objects",
+        "the `meshes` table of an `objects` stage",
+    )];
+    const OUTPUTS: &'static [Slot] = &[Slot::new(
+        "grids",
+        "object_id, category, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied, volume_cm3, clipped",
+    )];
 
     fn validate(&self, p: &VoxelsParams) -> Result<(), ParamError> {
         if !(4..=512).contains(&p.size) {
@@ -169,7 +169,7 @@ impl Stage for Voxels {
 }
 
 /// The columns that say where each row's grid sits: `size`, `origin_x/y/z`, `voxel_m`.
-trait GridBoxColumns {
+pub trait GridBoxColumns {
     fn grid_boxes(self, specs: &[GridSpec]) -> Self;
 }
 
@@ -227,19 +227,16 @@ impl Stage for Partials {
     const VERSION: u32 = 2;
     const DOC: &'static str = "Each view's back-projected points as an occupancy grid (a voxel is occupied when a point falls in it) on the same box as the object's solid grid: the network's input X_i.";
     const INPUTS: &'static [Slot] = &[
-        Slot {
-            name: "scans",
-            doc: "the `views` table of a `scans` stage",
-        },
-        Slot {
-            name: "voxels",
-            doc: "the `grids` table of a `voxels` stage (for each object's grid box)",
-        },
+        Slot::new("scans", "the `views` table of a `scans` stage"),
+        Slot::new(
+            "voxels",
+            "the `grids` table of a `voxels` stage (for each object's grid box)",
+        ),
     ];
-    const OUTPUTS: &'static [Slot] = &[Slot {
-        name: "grids",
-        doc: "object_id, category, view, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied",
-    }];
+    const OUTPUTS: &'static [Slot] = &[Slot::new(
+        "grids",
+        "object_id, category, view, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied",
+    )];
 
     fn run(
         &self,
@@ -341,19 +338,13 @@ impl Stage for GridChamfer {
     const VERSION: u32 = 1;
     const DOC: &'static str = "Chamfer distance (eq. 6: sums of squared nearest-neighbour distances both ways) between each object's predicted and true grids, from `points` samples inside their surface voxels (occupied voxels with an empty face neighbour). Rows of one object in `predicted` (partial views) are united.";
     const INPUTS: &'static [Slot] = &[
-        Slot {
-            name: "predicted",
-            doc: "a grids table: partials, a reconstruction",
-        },
-        Slot {
-            name: "truth",
-            doc: "the `grids` table of a `voxels` stage",
-        },
+        Slot::new("predicted", "a grids table: partials, a reconstruction"),
+        Slot::new("truth", "the `grids` table of a `voxels` stage"),
     ];
-    const OUTPUTS: &'static [Slot] = &[Slot {
-        name: "distances",
-        doc: "object_id, category, chamfer (m², sum over both directions), rms_mm (root mean squared nearest-neighbour distance)",
-    }];
+    const OUTPUTS: &'static [Slot] = &[Slot::new(
+        "distances",
+        "object_id, category, chamfer (m², sum over both directions), rms_mm (root mean squared nearest-neighbour distance)",
+    )];
 
     fn validate(&self, p: &GridChamferParams) -> Result<(), ParamError> {
         if p.points < 16 {

@@ -1,5 +1,6 @@
-//! The knowledge base and retrieval, end to end: held-out objects, rescanned from a few
-//! partial views, retrieve objects of their own class far above chance.
+//! The downstream stages end to end: the knowledge base and retrieval (held-out objects,
+//! rescanned from a few partial views, retrieve their own class far above chance), and the
+//! classical reconstructions with the paper's metrics.
 
 mod common;
 
@@ -132,5 +133,99 @@ fn a_user_download_is_read_with_its_broken_files_reported() {
         missing.stderr.contains("nowhere") && missing.stderr.contains("<object_id>_<Affordance>"),
         "{}",
         missing.stderr
+    );
+}
+
+const RECONSTRUCTION: &str = r#"
+[stage.objects]
+kind = "objects"
+per_category = 2
+segments = 12
+
+[stage.scans]
+kind = "scans"
+in = { objects = "objects" }
+views = 4
+resolution = [64, 64]
+elevation_deg = 25.0
+
+[stage.voxels]
+kind = "voxels"
+in = { objects = "objects" }
+
+[stage.partials]
+kind = "partials"
+in = { scans = "scans", voxels = "voxels" }
+
+[stage.split]
+kind = "split"
+in = { objects = "objects" }
+test_fraction = 0.5
+
+[stage.partial_input]
+kind = "partial_input"
+in = { partials = "partials", split = "split" }
+views = [1, 2, 4, 9]
+
+[stage.space_carving]
+kind = "space_carving"
+in = { scans = "scans", voxels = "voxels", split = "split" }
+views = [1, 2, 4, 9]
+
+[stage.metrics]
+kind = "metrics"
+in = { reconstructions = ["partial_input", "space_carving"], truth = "voxels" }
+"#;
+
+#[test]
+fn baselines_and_metrics_follow_the_paper_definitions() {
+    let p = Project::new();
+    p.write("p.toml", RECONSTRUCTION);
+    let run = p.run(&["run", "p.toml"]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let rows = p.run(&["show", "p.toml", "metrics", "--format", "json"]);
+    let rows: serde_json::Value = serde_json::from_str(&rows.stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    // 5 test + 2 unseen objects, 2 methods, view counts 1, 2, 4 (9 is more than was scanned).
+    assert_eq!(rows.len(), 7 * 2 * 3);
+    for r in rows {
+        let (iou, hr, acc) = (
+            r["iou"].as_f64().unwrap(),
+            r["hit_rate"].as_f64().unwrap(),
+            r["accuracy"].as_f64().unwrap(),
+        );
+        assert!((iou - (hr + acc - 1.0)).abs() < 1e-12, "{r}");
+        for key in ["method", "category", "views", "volume_cm3", "volume_error"] {
+            assert!(r.get(key).is_some(), "{key} missing in {r}");
+        }
+    }
+    let methods: std::collections::BTreeSet<&str> =
+        rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert_eq!(
+        methods.into_iter().collect::<Vec<_>>(),
+        vec!["partial_input", "space_carving"]
+    );
+    // Carving keeps what it never sees: it misses little of the solid.
+    let carving: Vec<f64> = rows
+        .iter()
+        .filter(|r| r["method"] == "space_carving")
+        .map(|r| r["hit_rate"].as_f64().unwrap())
+        .collect();
+    assert!(
+        carving.iter().sum::<f64>() / carving.len() as f64 > 0.9,
+        "{carving:?}"
+    );
+
+    // A list where one table is expected is an error naming the slot.
+    p.write(
+        "p.toml",
+        &RECONSTRUCTION.replace("truth = \"voxels\"", "truth = [\"voxels\"]"),
+    );
+    let e = p.run(&["check", "p.toml"]);
+    assert!(
+        e.stderr
+            .contains("input `truth` of kind `metrics` takes one table, not a list"),
+        "{}",
+        e.stderr
     );
 }

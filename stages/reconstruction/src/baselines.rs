@@ -1,0 +1,342 @@
+//! Reconstructions without learning: the partial input itself (the floor every method must
+//! beat) and space carving (the visual hull of the depth scans).
+
+use std::collections::BTreeMap;
+
+use arrow_array::types::{Float32Type, Float64Type};
+use arrow_array::{Float64Array, ListArray, StringArray, UInt32Array};
+use nalgebra::{Matrix4, Point3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use volgrasp_api::{
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, column, list_values,
+};
+use volgrasp_geometry::{GridSpec, VoxelGrid};
+
+use crate::{Reconstruction, selected, table, view_subset};
+
+/// Which objects and view counts a reconstruction stage produces.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ViewsParams {
+    /// Numbers of views to reconstruct from (default [1, 2, 3, 5, 8]); counts beyond the
+    /// views scanned are left out.
+    pub views: Vec<usize>,
+    /// Splits to reconstruct (default ["test", "unseen"]).
+    pub subset: Vec<String>,
+}
+
+impl Default for ViewsParams {
+    fn default() -> Self {
+        ViewsParams {
+            views: vec![1, 2, 3, 5, 8],
+            subset: vec!["test".into(), "unseen".into()],
+        }
+    }
+}
+
+fn validate_views(p: &ViewsParams) -> Result<(), ParamError> {
+    if p.views.is_empty() || p.views.contains(&0) {
+        return Err(ParamError::new(
+            "views",
+            "list at least one view count, each at least 1",
+        ));
+    }
+    for s in &p.subset {
+        if !["train", "test", "unseen"].contains(&s.as_str()) {
+            return Err(ParamError::new(
+                "subset",
+                format!("`{s}` is not a split (train, test, unseen)"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+const SPLIT: Slot = Slot::new("split", "the `split` table of a `split` stage");
+const OUT: &[Slot] = &[Slot::new(
+    "reconstructions",
+    "object_id, category, method, views, grid box, grid (bit-packed), occupied",
+)];
+
+pub struct PartialInput;
+
+impl Stage for PartialInput {
+    type Params = ViewsParams;
+    const KIND: &'static str = "partial_input";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "The floor: the union of an object's partial input grids for 1..n views, as a reconstruction (method `partial_input`).";
+    const INPUTS: &'static [Slot] = &[
+        Slot::new("partials", "the `grids` table of a `partials` stage"),
+        SPLIT,
+    ];
+    const OUTPUTS: &'static [Slot] = OUT;
+
+    fn validate(&self, p: &ViewsParams) -> Result<(), ParamError> {
+        validate_views(p)
+    }
+
+    fn run(&self, p: &ViewsParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
+        let wanted = selected(inputs, &p.subset)?;
+        let partials = inputs.get("partials")?;
+        let ids = column::<StringArray>(partials, "object_id")?;
+        let views = column::<UInt32Array>(partials, "view")?;
+        let specs = volgrasp_voxels::grid_specs(partials)?;
+        let mut rows_of: BTreeMap<&str, Vec<(u32, usize)>> = BTreeMap::new();
+        for r in 0..partials.num_rows() {
+            if wanted.contains_key(ids.value(r)) {
+                rows_of
+                    .entry(ids.value(r))
+                    .or_default()
+                    .push((views.value(r), r));
+            }
+        }
+        let mut out = Vec::new();
+        for (id, mut rows) in rows_of {
+            ctx.check_cancelled()?;
+            rows.sort();
+            for &k in p.views.iter().filter(|&&k| k <= rows.len()) {
+                let mut grid = VoxelGrid::new(specs[id].size);
+                for i in view_subset(rows.len(), k) {
+                    grid.union_with(&volgrasp_voxels::read_grid(partials, rows[i].1)?);
+                }
+                out.push(Reconstruction {
+                    object_id: id.into(),
+                    category: wanted[id].clone(),
+                    method: "partial_input".into(),
+                    views: k,
+                    spec: specs[id],
+                    grid,
+                });
+            }
+        }
+        Ok(Outputs::new()
+            .with("reconstructions", table(&out)?)
+            .summary(format!("{} reconstructions", out.len())))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SpaceCarvingParams {
+    /// Numbers of views to carve with (default [1, 2, 3, 5, 8]).
+    pub views: Vec<usize>,
+    /// Splits to reconstruct (default ["test", "unseen"]).
+    pub subset: Vec<String>,
+    /// A voxel is free when it lies this many voxel edges in front of the observed surface
+    /// (default 1.0), so surface voxels are not carved by depth noise.
+    pub tolerance_voxels: f64,
+}
+
+impl Default for SpaceCarvingParams {
+    fn default() -> Self {
+        let v = ViewsParams::default();
+        SpaceCarvingParams {
+            views: v.views,
+            subset: v.subset,
+            tolerance_voxels: 1.0,
+        }
+    }
+}
+
+pub struct SpaceCarving;
+
+/// One depth view rebuilt from its back-projected points.
+struct View {
+    object_to_camera: Matrix4<f64>,
+    width: usize,
+    height: usize,
+    fx: f64,
+    fy: f64,
+    cx: f64,
+    cy: f64,
+    /// Nearest observed depth per pixel, 0 where nothing returned.
+    depth: Vec<f64>,
+}
+
+impl View {
+    /// Whether nothing returned at (u, v) or around it: a pixel of background, not a lone
+    /// dropout, so its ray is free all the way.
+    fn background(&self, u: usize, v: usize) -> bool {
+        let (u0, v0) = (u.saturating_sub(1), v.saturating_sub(1));
+        (v0..=(v + 1).min(self.height - 1)).all(|y| {
+            (u0..=(u + 1).min(self.width - 1)).all(|x| self.depth[y * self.width + x] == 0.0)
+        })
+    }
+
+    /// Whether the point `p` (object frame) is seen to be empty.
+    fn free(&self, p: Point3<f64>, tolerance: f64) -> bool {
+        let c = self.object_to_camera.transform_point(&p);
+        if c.z <= 1e-6 {
+            return false;
+        }
+        let (u, v) = (self.fx * c.x / c.z + self.cx, self.fy * c.y / c.z + self.cy);
+        if u < 0.0 || v < 0.0 || u >= self.width as f64 || v >= self.height as f64 {
+            return false; // outside the image: not seen
+        }
+        let (u, v) = (u as usize, v as usize);
+        let d = self.depth[v * self.width + u];
+        if d == 0.0 {
+            self.background(u, v)
+        } else {
+            c.z < d - tolerance
+        }
+    }
+}
+
+impl Stage for SpaceCarving {
+    type Params = SpaceCarvingParams;
+    const KIND: &'static str = "space_carving";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "The classical baseline, no learning: the visual hull of 1..n depth scans. A voxel is removed when some view sees its centre in front of the observed surface (by more than `tolerance_voxels`) or sees background there; what no view sees stays solid (method `space_carving`).";
+    const INPUTS: &'static [Slot] = &[
+        Slot::new(
+            "scans",
+            "the `views` table of a `scans` stage (poses, intrinsics and points)",
+        ),
+        Slot::new(
+            "voxels",
+            "the `grids` table of a `voxels` stage (for each object's grid box)",
+        ),
+        SPLIT,
+    ];
+    const OUTPUTS: &'static [Slot] = OUT;
+
+    fn validate(&self, p: &SpaceCarvingParams) -> Result<(), ParamError> {
+        validate_views(&ViewsParams {
+            views: p.views.clone(),
+            subset: p.subset.clone(),
+        })?;
+        if !(p.tolerance_voxels >= 0.0) {
+            return Err(ParamError::new("tolerance_voxels", "must be zero or more"));
+        }
+        Ok(())
+    }
+
+    fn run(
+        &self,
+        p: &SpaceCarvingParams,
+        inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError> {
+        let wanted = selected(inputs, &p.subset)?;
+        let scans = inputs.get("scans")?;
+        let specs = volgrasp_voxels::grid_specs(inputs.get("voxels")?)?;
+        let ids = column::<StringArray>(scans, "object_id")?;
+        let view_index = column::<UInt32Array>(scans, "view")?;
+        let mut rows_of: BTreeMap<&str, Vec<(u32, usize)>> = BTreeMap::new();
+        for r in 0..scans.num_rows() {
+            if wanted.contains_key(ids.value(r)) {
+                rows_of
+                    .entry(ids.value(r))
+                    .or_default()
+                    .push((view_index.value(r), r));
+            }
+        }
+        let objects: Vec<(&str, Vec<(u32, usize)>)> = rows_of
+            .into_iter()
+            .map(|(id, mut rows)| {
+                rows.sort();
+                (id, rows)
+            })
+            .collect();
+        let progress = ctx.progress("objects", objects.len() as u64);
+        let per_object: Vec<Vec<Reconstruction>> = objects
+            .par_iter()
+            .map(|(id, rows)| {
+                ctx.check_cancelled()?;
+                let spec = specs.get(*id).ok_or_else(|| {
+                    StageError::msg(format!("object `{id}` was scanned but has no grid box"))
+                })?;
+                let views: Vec<View> = rows
+                    .iter()
+                    .map(|&(_, r)| view(scans, r))
+                    .collect::<Result<_, _>>()?;
+                let out = p
+                    .views
+                    .iter()
+                    .filter(|&&k| k <= views.len())
+                    .map(|&k| {
+                        let subset: Vec<&View> = view_subset(views.len(), k)
+                            .into_iter()
+                            .map(|i| &views[i])
+                            .collect();
+                        Reconstruction {
+                            object_id: id.to_string(),
+                            category: wanted[*id].clone(),
+                            method: "space_carving".into(),
+                            views: k,
+                            spec: *spec,
+                            grid: carve(spec, &subset, p.tolerance_voxels * spec.voxel),
+                        }
+                    })
+                    .collect();
+                progress.advance(1);
+                Ok(out)
+            })
+            .collect::<Result<_, StageError>>()?;
+        let out: Vec<Reconstruction> = per_object.into_iter().flatten().collect();
+        Ok(Outputs::new()
+            .with("reconstructions", table(&out)?)
+            .summary(format!("{} reconstructions", out.len())))
+    }
+}
+
+fn view(scans: &arrow_array::RecordBatch, row: usize) -> Result<View, StageError> {
+    let f = |name: &str| column::<Float64Array>(scans, name).map(|c| c.value(row));
+    let (width, height) = (
+        column::<UInt32Array>(scans, "width")?.value(row) as usize,
+        column::<UInt32Array>(scans, "height")?.value(row) as usize,
+    );
+    let pose = Matrix4::from_row_slice(list_values::<Float64Type>(
+        column::<ListArray>(scans, "pose")?,
+        row,
+    )?);
+    let object_to_camera = pose
+        .try_inverse()
+        .ok_or_else(|| StageError::msg("a camera pose is not invertible"))?;
+    let mut v = View {
+        object_to_camera,
+        width,
+        height,
+        fx: f("fx")?,
+        fy: f("fy")?,
+        cx: f("cx")?,
+        cy: f("cy")?,
+        depth: vec![0.0; width * height],
+    };
+    // Each point came from one pixel: project it back to rebuild the depth image.
+    for p in list_values::<Float32Type>(column::<ListArray>(scans, "points")?, row)?.chunks_exact(3)
+    {
+        let c =
+            v.object_to_camera
+                .transform_point(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+        let (u, w) = (
+            (v.fx * c.x / c.z + v.cx).floor(),
+            (v.fy * c.y / c.z + v.cy).floor(),
+        );
+        if c.z > 0.0 && u >= 0.0 && w >= 0.0 && (u as usize) < width && (w as usize) < height {
+            let d = &mut v.depth[w as usize * width + u as usize];
+            if *d == 0.0 || c.z < *d {
+                *d = c.z;
+            }
+        }
+    }
+    Ok(v)
+}
+
+fn carve(spec: &GridSpec, views: &[&View], tolerance: f64) -> VoxelGrid {
+    let mut grid = VoxelGrid::new(spec.size);
+    for z in 0..spec.size {
+        for y in 0..spec.size {
+            for x in 0..spec.size {
+                let c = spec.centre(x, y, z);
+                let p = Point3::new(c[0], c[1], c[2]);
+                if !views.iter().any(|v| v.free(p, tolerance)) {
+                    grid.set(x, y, z);
+                }
+            }
+        }
+    }
+    grid
+}

@@ -1,0 +1,97 @@
+//! Reconstructions of solid volumes from 1..n views, the classical baselines, and the
+//! metrics of the paper.
+//!
+//! Every reconstruction method outputs the same `reconstructions` table — object_id,
+//! category, method, views, the grid box (size, origin_x/y/z, voxel_m), grid (bit-packed)
+//! and occupied — so `metrics` compares any set of methods side by side.
+
+pub mod baselines;
+pub mod metrics;
+
+use std::collections::BTreeMap;
+
+use arrow_array::{BinaryArray, RecordBatch, StringArray, UInt32Array};
+use volgrasp_api::{Inputs, StageError, TableBuilder, column};
+use volgrasp_geometry::{GridSpec, VoxelGrid};
+use volgrasp_voxels::GridBoxColumns;
+
+pub use baselines::{PartialInput, SpaceCarving};
+pub use metrics::Metrics;
+
+/// `k` of `n` views, evenly spread: the view indices a k-view reconstruction uses.
+pub fn view_subset(n: usize, k: usize) -> Vec<usize> {
+    (0..k.min(n))
+        .map(|i| (2 * i + 1) * n / (2 * k.min(n)))
+        .collect()
+}
+
+/// One reconstructed grid.
+pub struct Reconstruction {
+    pub object_id: String,
+    pub category: String,
+    pub method: String,
+    pub views: usize,
+    pub spec: GridSpec,
+    pub grid: VoxelGrid,
+}
+
+pub fn table(rows: &[Reconstruction]) -> Result<RecordBatch, StageError> {
+    let specs: Vec<GridSpec> = rows.iter().map(|r| r.spec).collect();
+    TableBuilder::new()
+        .column(
+            "object_id",
+            StringArray::from_iter_values(rows.iter().map(|r| &r.object_id)),
+        )
+        .column(
+            "category",
+            StringArray::from_iter_values(rows.iter().map(|r| &r.category)),
+        )
+        .column(
+            "method",
+            StringArray::from_iter_values(rows.iter().map(|r| &r.method)),
+        )
+        .column(
+            "views",
+            UInt32Array::from_iter_values(rows.iter().map(|r| r.views as u32)),
+        )
+        .grid_boxes(&specs)
+        .column(
+            "grid",
+            BinaryArray::from_iter_values(rows.iter().map(|r| r.grid.to_bytes())),
+        )
+        .column(
+            "occupied",
+            UInt32Array::from_iter_values(rows.iter().map(|r| r.grid.count() as u32)),
+        )
+        .build()
+}
+
+/// The objects to reconstruct: those whose split (the `split` input) is in `subsets`,
+/// by object id → category.
+pub fn selected(
+    inputs: &Inputs,
+    subsets: &[String],
+) -> Result<BTreeMap<String, String>, StageError> {
+    let split = inputs.get("split")?;
+    let ids = column::<StringArray>(split, "object_id")?;
+    let categories = column::<StringArray>(split, "category")?;
+    let which = column::<StringArray>(split, "split")?;
+    Ok((0..split.num_rows())
+        .filter(|&r| subsets.iter().any(|s| s == which.value(r)))
+        .map(|r| (ids.value(r).to_string(), categories.value(r).to_string()))
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn view_subsets_spread_evenly() {
+        assert_eq!(view_subset(8, 1), vec![4]);
+        assert_eq!(view_subset(8, 2), vec![2, 6]);
+        assert_eq!(view_subset(8, 8), (0..8).collect::<Vec<_>>());
+        assert_eq!(view_subset(3, 5), vec![0, 1, 2]);
+        assert_eq!(view_subset(125, 5), vec![12, 37, 62, 87, 112]);
+    }
+}

@@ -1,0 +1,311 @@
+//! IoU, hit rate and accuracy per object exactly as the paper defines them, with volumes.
+//!
+//! For a prediction y and ground truth ŷ, with U = |y ∪ ŷ|:
+//! IoU = |y ∩ ŷ| / U, hit rate = 1 − FN / U, accuracy = 1 − FP / U; so IoU = HR + acc − 1.
+
+use std::collections::BTreeMap;
+
+use arrow_array::{Float64Array, StringArray, UInt32Array};
+use serde::{Deserialize, Serialize};
+use volgrasp_api::{Context, Inputs, Outputs, Slot, Stage, StageError, TableBuilder, column};
+use volgrasp_geometry::VoxelGrid;
+
+/// The paper's three scores for one object.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scores {
+    pub iou: f64,
+    pub hit_rate: f64,
+    pub accuracy: f64,
+}
+
+pub fn scores(predicted: &VoxelGrid, truth: &VoxelGrid) -> Scores {
+    let union = predicted.union_count(truth);
+    if union == 0 {
+        return Scores {
+            iou: 1.0,
+            hit_rate: 1.0,
+            accuracy: 1.0,
+        }; // both empty: nothing to get wrong
+    }
+    let both = predicted.intersection_count(truth);
+    let false_negatives = truth.count() - both;
+    let false_positives = predicted.count() - both;
+    let u = union as f64;
+    Scores {
+        iou: both as f64 / u,
+        hit_rate: 1.0 - false_negatives as f64 / u,
+        accuracy: 1.0 - false_positives as f64 / u,
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsParams {}
+
+pub struct Metrics;
+
+struct Row {
+    method: String,
+    object_id: String,
+    category: String,
+    views: u32,
+    scores: Scores,
+    volume: f64,
+    true_volume: f64,
+}
+
+impl Stage for Metrics {
+    type Params = MetricsParams;
+    const KIND: &'static str = "metrics";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "IoU, hit rate and accuracy (the paper's definitions) and the volume in cm3 with its relative error, per method, object and view count, against the solid ground truth; and their means per method, category and view count.";
+    const INPUTS: &'static [Slot] = &[
+        Slot::many(
+            "reconstructions",
+            "reconstructions tables, one or more methods each",
+        ),
+        Slot::new("truth", "the `grids` table of a `voxels` stage"),
+    ];
+    const OUTPUTS: &'static [Slot] = &[
+        Slot::new(
+            "per_object",
+            "method, object_id, category, views, iou, hit_rate, accuracy, volume_cm3, true_volume_cm3, volume_error",
+        ),
+        Slot::new(
+            "by_category",
+            "method, category (`all` pools them), views, objects, and the means of iou, hit_rate, accuracy, volume_error",
+        ),
+    ];
+
+    fn run(
+        &self,
+        _: &MetricsParams,
+        inputs: &Inputs,
+        ctx: &Context,
+    ) -> Result<Outputs, StageError> {
+        let truth_table = inputs.get("truth")?;
+        let truth_ids = column::<StringArray>(truth_table, "object_id")?;
+        let truth: BTreeMap<&str, usize> = (0..truth_table.num_rows())
+            .map(|r| (truth_ids.value(r), r))
+            .collect();
+        let specs = volgrasp_voxels::grid_specs(truth_table)?;
+        let mut rows = Vec::new();
+        for table in inputs.get_all("reconstructions") {
+            ctx.check_cancelled()?;
+            let ids = column::<StringArray>(table, "object_id")?;
+            let categories = column::<StringArray>(table, "category")?;
+            let methods = column::<StringArray>(table, "method")?;
+            let views = column::<UInt32Array>(table, "views")?;
+            for r in 0..table.num_rows() {
+                let id = ids.value(r);
+                let t = *truth.get(id).ok_or_else(|| {
+                    StageError::msg(format!(
+                        "object `{id}` was reconstructed but has no ground truth"
+                    ))
+                })?;
+                let (predicted, true_grid) = (
+                    volgrasp_voxels::read_grid(table, r)?,
+                    volgrasp_voxels::read_grid(truth_table, t)?,
+                );
+                if predicted.size() != true_grid.size() {
+                    return Err(StageError::msg(format!(
+                        "object `{id}`: a {}³ reconstruction against a {}³ ground truth",
+                        predicted.size(),
+                        true_grid.size()
+                    )));
+                }
+                let voxel_cm3 = specs[id].voxel_cm3();
+                rows.push(Row {
+                    method: methods.value(r).into(),
+                    object_id: id.into(),
+                    category: categories.value(r).into(),
+                    views: views.value(r),
+                    scores: scores(&predicted, &true_grid),
+                    volume: predicted.count() as f64 * voxel_cm3,
+                    true_volume: true_grid.count() as f64 * voxel_cm3,
+                });
+            }
+        }
+        let error = |r: &Row| {
+            if r.true_volume > 0.0 {
+                (r.volume - r.true_volume) / r.true_volume
+            } else {
+                f64::NAN
+            }
+        };
+        let per_object = TableBuilder::new()
+            .column(
+                "method",
+                StringArray::from_iter_values(rows.iter().map(|r| &r.method)),
+            )
+            .column(
+                "object_id",
+                StringArray::from_iter_values(rows.iter().map(|r| &r.object_id)),
+            )
+            .column(
+                "category",
+                StringArray::from_iter_values(rows.iter().map(|r| &r.category)),
+            )
+            .column(
+                "views",
+                UInt32Array::from_iter_values(rows.iter().map(|r| r.views)),
+            )
+            .column(
+                "iou",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.scores.iou)),
+            )
+            .column(
+                "hit_rate",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.scores.hit_rate)),
+            )
+            .column(
+                "accuracy",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.scores.accuracy)),
+            )
+            .column(
+                "volume_cm3",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.volume)),
+            )
+            .column(
+                "true_volume_cm3",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.true_volume)),
+            )
+            .column(
+                "volume_error",
+                Float64Array::from_iter_values(rows.iter().map(error)),
+            )
+            .build()?;
+
+        // Means per (method, category, views), and pooled over categories as `all`.
+        let mut groups: BTreeMap<(String, String, u32), Vec<&Row>> = BTreeMap::new();
+        for r in &rows {
+            groups
+                .entry((r.method.clone(), r.category.clone(), r.views))
+                .or_default()
+                .push(r);
+            groups
+                .entry((r.method.clone(), "all".into(), r.views))
+                .or_default()
+                .push(r);
+        }
+        let mean = |g: &[&Row], f: &dyn Fn(&Row) -> f64| {
+            let values: Vec<f64> = g.iter().map(|r| f(r)).filter(|v| v.is_finite()).collect();
+            values.iter().sum::<f64>() / values.len().max(1) as f64
+        };
+        let keys: Vec<&(String, String, u32)> = groups.keys().collect();
+        let column_of = |f: &dyn Fn(&Row) -> f64| {
+            Float64Array::from_iter_values(groups.values().map(|g| mean(g, f)))
+        };
+        let by_category = TableBuilder::new()
+            .column(
+                "method",
+                StringArray::from_iter_values(keys.iter().map(|k| &k.0)),
+            )
+            .column(
+                "category",
+                StringArray::from_iter_values(keys.iter().map(|k| &k.1)),
+            )
+            .column(
+                "views",
+                UInt32Array::from_iter_values(keys.iter().map(|k| k.2)),
+            )
+            .column(
+                "objects",
+                UInt32Array::from_iter_values(groups.values().map(|g| g.len() as u32)),
+            )
+            .column("iou", column_of(&|r| r.scores.iou))
+            .column("hit_rate", column_of(&|r| r.scores.hit_rate))
+            .column("accuracy", column_of(&|r| r.scores.accuracy))
+            .column("volume_error", column_of(&error))
+            .build()?;
+
+        // One line per method: pooled IoU / hit rate / accuracy by view count.
+        let mut outputs = Outputs::new()
+            .with("per_object", per_object)
+            .with("by_category", by_category);
+        let mut by_method: BTreeMap<&str, Vec<String>> = BTreeMap::new();
+        for ((method, category, views), g) in &groups {
+            if category == "all" {
+                by_method.entry(method).or_default().push(format!(
+                    "{views}v {:.1}/{:.1}/{:.1}",
+                    100.0 * mean(g, &|r| r.scores.iou),
+                    100.0 * mean(g, &|r| r.scores.hit_rate),
+                    100.0 * mean(g, &|r| r.scores.accuracy)
+                ));
+            }
+        }
+        for (method, cells) in by_method {
+            outputs = outputs.summary(format!(
+                "{method:14} IoU/HR/acc % by views: {}",
+                cells.join(", ")
+            ));
+        }
+        Ok(outputs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(cells: &[[usize; 3]]) -> VoxelGrid {
+        let mut g = VoxelGrid::new(4);
+        for &[x, y, z] in cells {
+            g.set(x, y, z);
+        }
+        g
+    }
+
+    #[test]
+    fn hand_computed_scores() {
+        // truth: 4 voxels; prediction: 3 of them plus 2 wrong. ∩ = 3, ∪ = 6, FN = 1, FP = 2.
+        let truth = grid(&[[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]]);
+        let predicted = grid(&[[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [0, 2, 0]]);
+        let s = scores(&predicted, &truth);
+        assert!((s.iou - 0.5).abs() < 1e-12);
+        assert!((s.hit_rate - (1.0 - 1.0 / 6.0)).abs() < 1e-12);
+        assert!((s.accuracy - (1.0 - 2.0 / 6.0)).abs() < 1e-12);
+        assert_eq!(
+            scores(&truth, &truth),
+            Scores {
+                iou: 1.0,
+                hit_rate: 1.0,
+                accuracy: 1.0
+            }
+        );
+        let empty = VoxelGrid::new(4);
+        assert_eq!(
+            scores(&empty, &truth),
+            Scores {
+                iou: 0.0,
+                hit_rate: 0.0,
+                accuracy: 1.0
+            }
+        );
+    }
+
+    #[test]
+    fn iou_is_hit_rate_plus_accuracy_minus_one() {
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) as usize
+        };
+        for _ in 0..200 {
+            let (mut a, mut b) = (VoxelGrid::new(4), VoxelGrid::new(4));
+            for _ in 0..next() % 40 {
+                a.set(next() % 4, next() % 4, next() % 4);
+            }
+            for _ in 0..next() % 40 {
+                b.set(next() % 4, next() % 4, next() % 4);
+            }
+            let s = scores(&a, &b);
+            assert!(
+                (s.iou - (s.hit_rate + s.accuracy - 1.0)).abs() < 1e-12,
+                "{s:?}"
+            );
+        }
+    }
+}
