@@ -91,7 +91,7 @@ fn palm_pose(i: &Interaction) -> Isometry3<f64> {
 impl Stage for Kb {
     type Params = KbParams;
     const KIND: &'static str = "kb";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "The AffordPose knowledge base: interactions read from the published layout (the built-in household set is written in that format and read back by the same loader), regrouped into the tasks handle_grasp, wrap_grasp, lift and press, with area-uniform surface samples per object and part.";
     const INPUTS: &'static [Slot] = &[];
     const OUTPUTS: &'static [Slot] = &[
@@ -109,21 +109,12 @@ impl Stage for Kb {
         ),
         Slot::new(
             "queries",
-            "the held-out objects as a meshes table (object_id, category = class, vertices, triangles), to scan and retrieve",
+            "the held-out objects as a meshes table (as `objects` outputs; category = class), to scan and retrieve",
         ),
     ];
 
     fn validate(&self, p: &KbParams) -> Result<(), ParamError> {
-        if let Source::Named(n) = &p.source
-            && n != "builtin"
-        {
-            return Err(ParamError::new(
-                "source",
-                format!(
-                    "`{n}` is not a source: write \"builtin\" or {{ dir = \"path/to/AffordPose\" }}"
-                ),
-            ));
-        }
+        p.source.check("path/to/AffordPose")?;
         if !(0.0..1.0).contains(&p.holdout) {
             return Err(ParamError::new(
                 "holdout",
@@ -337,34 +328,18 @@ impl Stage for Kb {
             )
             .build()?;
 
-        let queries_table = TableBuilder::new()
-            .column(
-                "object_id",
-                StringArray::from_iter_values(queries.iter().map(|o| &o.id)),
-            )
-            .column(
-                "category",
-                StringArray::from_iter_values(queries.iter().map(|o| &o.class)),
-            )
-            .column(
-                "vertices",
-                list_column::<Float64Type>(
-                    &queries
-                        .iter()
-                        .map(|o| o.mesh.flat_vertices())
-                        .collect::<Vec<_>>(),
-                ),
-            )
-            .column(
-                "triangles",
-                list_column::<arrow_array::types::UInt32Type>(
-                    &queries
-                        .iter()
-                        .map(|o| o.mesh.flat_triangles())
-                        .collect::<Vec<_>>(),
-                ),
-            )
-            .build()?;
+        let queries_table = volgrasp_objects::meshes_table(
+            &queries
+                .iter()
+                .map(|o| volgrasp_objects::MeshRow {
+                    id: o.id.clone(),
+                    category: o.class.clone(),
+                    origin: format!("affordpose:{}", o.id),
+                    mesh: o.mesh.clone(),
+                    repair: Default::default(),
+                })
+                .collect::<Vec<_>>(),
+        )?;
 
         let summary = format!(
             "{} objects in {} classes indexed with {} grasps ({} held out as queries, {} files skipped)",

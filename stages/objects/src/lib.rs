@@ -23,6 +23,19 @@ pub enum Source {
     Folder { dir: PathBuf },
 }
 
+impl Source {
+    /// A named source must be `"builtin"`; `example` shows a folder in the message.
+    pub fn check(&self, example: &str) -> Result<(), ParamError> {
+        match self {
+            Source::Named(name) if name != "builtin" => Err(ParamError::new(
+                "source",
+                format!("`{name}` is not a source: write \"builtin\" or {{ dir = \"{example}\" }}"),
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ObjectsParams {
@@ -62,12 +75,15 @@ impl Default for ObjectsParams {
 
 pub struct Objects;
 
-struct Entry {
-    id: String,
-    category: String,
-    origin: String,
-    mesh: Mesh,
-    repair: RepairReport,
+/// One row of a meshes table (the `objects` stage's output, and any stage's that makes
+/// objects other stages can scan and voxelize).
+pub struct MeshRow {
+    pub id: String,
+    pub category: String,
+    /// Where the mesh came from (`builtin:<part>`, a file path, …).
+    pub origin: String,
+    pub mesh: Mesh,
+    pub repair: RepairReport,
 }
 
 impl Stage for Objects {
@@ -82,16 +98,7 @@ impl Stage for Objects {
     )];
 
     fn validate(&self, p: &ObjectsParams) -> Result<(), ParamError> {
-        if let Source::Named(name) = &p.source
-            && name != "builtin"
-        {
-            return Err(ParamError::new(
-                "source",
-                format!(
-                    "`{name}` is not a source: write \"builtin\" or {{ dir = \"path/to/meshes\" }}"
-                ),
-            ));
-        }
+        p.source.check("path/to/meshes")?;
         for c in &p.categories {
             if !catalogue::CATEGORIES.iter().any(|k| k.name == c) {
                 let names: Vec<_> = catalogue::CATEGORIES.iter().map(|k| k.name).collect();
@@ -143,12 +150,12 @@ impl Stage for Objects {
             triangles
         );
         Ok(Outputs::new()
-            .with("meshes", table(&entries)?)
+            .with("meshes", meshes_table(&entries)?)
             .summary(summary))
     }
 }
 
-fn builtin(p: &ObjectsParams, ctx: &Context) -> Result<Vec<Entry>, StageError> {
+fn builtin(p: &ObjectsParams, ctx: &Context) -> Result<Vec<MeshRow>, StageError> {
     let mut entries = Vec::new();
     for category in catalogue::CATEGORIES
         .iter()
@@ -160,7 +167,7 @@ fn builtin(p: &ObjectsParams, ctx: &Context) -> Result<Vec<Entry>, StageError> {
             let id = format!("{}/{part}_{i:03}", category.name);
             let mut mesh = catalogue::build(part, &mut ctx.rng(&[id.as_bytes()]), p.segments);
             let repair = mesh.repair();
-            entries.push(Entry {
+            entries.push(MeshRow {
                 id,
                 category: category.name.into(),
                 origin: format!("builtin:{part}"),
@@ -211,7 +218,7 @@ fn mesh_files(dir: &Path) -> Result<Vec<PathBuf>, StageError> {
     Ok(files)
 }
 
-fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<Entry>, StageError> {
+fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<MeshRow>, StageError> {
     let files = mesh_files(dir)?;
     let progress = ctx.progress("meshes", files.len() as u64);
     let mut entries = Vec::new();
@@ -260,7 +267,7 @@ fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<Entry
         if p.center {
             mesh.center();
         }
-        entries.push(Entry {
+        entries.push(MeshRow {
             id,
             category,
             origin: relative.to_string_lossy().into_owned(),
@@ -277,7 +284,8 @@ fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<Entry
     Ok(entries)
 }
 
-fn table(entries: &[Entry]) -> Result<RecordBatch, StageError> {
+/// The meshes table of `entries`; [`read_meshes`] reads it back.
+pub fn meshes_table(entries: &[MeshRow]) -> Result<RecordBatch, StageError> {
     let count = |f: fn(&RepairReport) -> usize| {
         UInt32Array::from_iter_values(entries.iter().map(|e| f(&e.repair) as u32))
     };
