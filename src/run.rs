@@ -329,7 +329,14 @@ fn execute(
     let started = Instant::now();
     let sink = reporter.stage(&stage.name);
     let ctx = Context::new(plan.seed, &plan.base_dir, &sink, cancel);
-    let outputs = match stage.stage.run(&stage.params, &inputs, &ctx) {
+    // Each running stage gets a thread pool of its own, so a long parallel stage cannot
+    // queue a short one's work behind its own (they share the global pool otherwise).
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let result = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+        Ok(pool) => pool.install(|| stage.stage.run(&stage.params, &inputs, &ctx)),
+        Err(_) => stage.stage.run(&stage.params, &inputs, &ctx),
+    };
+    let outputs = match result {
         Ok(o) => o,
         Err(StageError::Cancelled) => return Outcome::Cancelled,
         Err(StageError::Failed(message)) => return Outcome::Failed(message),
