@@ -27,7 +27,7 @@ use arrow_ipc::reader::FileReader;
 use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
 use serde::{Deserialize, Serialize};
 
-const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, and the latest run of each pipeline variant under `runs/`.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
+const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, the checkpoints of interrupted long stages under `checkpoints/`, and the latest run of each pipeline variant under `runs/`.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
 
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
@@ -177,6 +177,11 @@ impl Cache {
             .join("artifacts")
             .join(&hash[..2])
             .join(format!("{hash}.arrow"))
+    }
+
+    /// The folder where the stage computing `key` keeps checkpoints across interrupted runs.
+    pub fn checkpoint_dir(&self, key: &str) -> PathBuf {
+        self.root.join("checkpoints").join(key)
     }
 
     fn manifest_path(&self, key: &str) -> PathBuf {

@@ -125,6 +125,10 @@ impl ProgressSink for StageProgress<'_> {
         }
     }
 
+    fn note(&self, message: &str) {
+        self.reporter.line(&format!("[{}] {message}", self.name));
+    }
+
     fn warn(&self, message: &str) {
         self.reporter
             .line(&format!("warning: [{}] {message}", self.name));

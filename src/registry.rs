@@ -28,6 +28,8 @@ impl Registry {
             .with(volgrasp_reconstruction::PartialInput)
             .with(volgrasp_reconstruction::SpaceCarving)
             .with(volgrasp_reconstruction::Metrics)
+            .with(volgrasp_rgan::RganTrain)
+            .with(volgrasp_rgan::Reconstruct)
             .with(volgrasp_affordance::Kb)
             .with(volgrasp_affordance::Retrieve)
     }

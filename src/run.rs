@@ -328,7 +328,8 @@ fn execute(
     ));
     let started = Instant::now();
     let sink = reporter.stage(&stage.name);
-    let ctx = Context::new(plan.seed, &plan.base_dir, &sink, cancel);
+    let checkpoints = cache.checkpoint_dir(&key);
+    let ctx = Context::new(plan.seed, &plan.base_dir, &sink, cancel).with_checkpoints(&checkpoints);
     // Each running stage gets a thread pool of its own, so a long parallel stage cannot
     // queue a short one's work behind its own (they share the global pool otherwise).
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -378,6 +379,8 @@ fn execute(
     if let Err(e) = cache.write_manifest(&manifest) {
         return Outcome::Failed(e.to_string());
     }
+    // The outputs are stored: the checkpoints that led to them are no longer needed.
+    let _ = std::fs::remove_dir_all(&checkpoints);
     reporter.line(&format!("[{}] done in {seconds:.2} s", stage.name));
     let r = report("executed", &manifest, why, seconds);
     Outcome::Done(Box::new(manifest), r)

@@ -172,9 +172,23 @@ kind = "space_carving"
 in = { scans = "scans", voxels = "voxels", split = "split" }
 views = [1, 2, 4, 9]
 
+[stage.train]
+kind = "rgan.train"
+in = { partials = "partials", targets = "voxels", split = "split" }
+width = 2
+latent = 16
+hidden = 16
+epochs = 2
+max_views = 3
+
+[stage.rgan]
+kind = "reconstruct"
+in = { model = "train.model", partials = "partials", targets = "voxels", split = "split" }
+views = [1, 2, 4, 9]
+
 [stage.metrics]
 kind = "metrics"
-in = { reconstructions = ["partial_input", "space_carving"], truth = "voxels" }
+in = { reconstructions = ["rgan", "partial_input", "space_carving"], truth = "voxels" }
 "#;
 
 #[test]
@@ -186,8 +200,8 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
     let rows = p.run(&["show", "p.toml", "metrics", "--format", "json"]);
     let rows: serde_json::Value = serde_json::from_str(&rows.stdout).unwrap();
     let rows = rows.as_array().unwrap();
-    // 5 test + 2 unseen objects, 2 methods, view counts 1, 2, 4 (9 is more than was scanned).
-    assert_eq!(rows.len(), 7 * 2 * 3);
+    // 5 test + 2 unseen objects, 3 methods, view counts 1, 2, 4 (9 is more than was scanned).
+    assert_eq!(rows.len(), 7 * 3 * 3);
     for r in rows {
         let (iou, hr, acc) = (
             r["iou"].as_f64().unwrap(),
@@ -203,8 +217,37 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
         rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
     assert_eq!(
         methods.into_iter().collect::<Vec<_>>(),
-        vec!["partial_input", "space_carving"]
+        vec!["partial_input", "rgan", "space_carving"]
     );
+    // Only the learned method has probabilities, hence a best threshold of the four.
+    for r in rows {
+        let best = r["best_threshold"].as_f64();
+        if r["method"] == "rgan" {
+            assert!([0.2, 0.3, 0.4, 0.5].contains(&best.unwrap()), "{r}");
+            assert!(r["iou_best_threshold"].as_f64().unwrap().is_finite(), "{r}");
+        } else {
+            assert!(best.is_none_or(f64::is_nan), "{r}");
+        }
+    }
+    let log = p.run(&[
+        "show", "p.toml", "train", "--output", "log", "--format", "json",
+    ]);
+    let log: serde_json::Value = serde_json::from_str(&log.stdout).unwrap();
+    assert_eq!(log.as_array().unwrap().len(), 2, "one row per epoch: {log}");
+
+    // The threshold is the metrics' own: changing it reruns nothing upstream.
+    p.write(
+        "p.toml",
+        &RECONSTRUCTION.replace(
+            "truth = \"voxels\" }\n",
+            "truth = \"voxels\" }\nthreshold = 0.3\n",
+        ),
+    );
+    let rerun = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(rerun.code, 0, "{}", rerun.stderr);
+    assert_eq!(rerun.state("metrics"), "executed");
+    assert_eq!(rerun.state("train"), "cached");
+    assert_eq!(rerun.state("rgan"), "cached");
     // Carving keeps what it never sees: it misses little of the solid.
     let carving: Vec<f64> = rows
         .iter()

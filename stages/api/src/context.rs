@@ -12,6 +12,8 @@ pub trait ProgressSink: Send + Sync {
     /// A new phase of `total` items begins (e.g. "views", 1500).
     fn start(&self, unit: &str, total: u64);
     fn advance(&self, items: u64);
+    /// A line of news about the work (an epoch's losses).
+    fn note(&self, message: &str);
     /// A line worth a person's attention (a repaired mesh, a skipped file).
     fn warn(&self, message: &str);
 }
@@ -21,6 +23,7 @@ struct Silent;
 impl ProgressSink for Silent {
     fn start(&self, _: &str, _: u64) {}
     fn advance(&self, _: u64) {}
+    fn note(&self, _: &str) {}
     fn warn(&self, _: &str) {}
 }
 
@@ -30,6 +33,7 @@ pub struct Context<'a> {
     base_dir: &'a Path,
     sink: &'a dyn ProgressSink,
     cancel: &'a AtomicBool,
+    checkpoints: Option<&'a Path>,
 }
 
 static NEVER_CANCELLED: AtomicBool = AtomicBool::new(false);
@@ -46,7 +50,14 @@ impl<'a> Context<'a> {
             base_dir,
             sink,
             cancel,
+            checkpoints: None,
         }
+    }
+
+    /// Gives the stage a folder that outlives an interrupted run, for checkpoints.
+    pub fn with_checkpoints(mut self, dir: &'a Path) -> Self {
+        self.checkpoints = Some(dir);
+        self
     }
 
     /// A context that reports nothing and is never cancelled: for tests and examples.
@@ -57,6 +68,7 @@ impl<'a> Context<'a> {
             base_dir: Path::new("."),
             sink: &SILENT,
             cancel: &NEVER_CANCELLED,
+            checkpoints: None,
         }
     }
 
@@ -82,9 +94,21 @@ impl<'a> Context<'a> {
         ChaCha8Rng::from_seed(*hasher.finalize().as_bytes())
     }
 
+    /// Where a long stage keeps checkpoints, if the engine gives it a place: a folder
+    /// private to this exact computation (its cache key), kept when the run is interrupted
+    /// and removed once the stage's outputs are stored. It may not exist yet.
+    pub fn checkpoints(&self) -> Option<&Path> {
+        self.checkpoints
+    }
+
     pub fn progress(&self, unit: &str, total: u64) -> Progress<'_> {
         self.sink.start(unit, total);
         Progress { sink: self.sink }
+    }
+
+    /// A line of news for a person watching (an epoch's losses); not stored anywhere.
+    pub fn note(&self, message: &str) {
+        self.sink.note(message);
     }
 
     pub fn warn(&self, message: &str) {

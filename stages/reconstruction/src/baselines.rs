@@ -107,6 +107,7 @@ impl Stage for PartialInput {
                     views: k,
                     spec: specs[id],
                     grid,
+                    probabilities: None,
                 });
             }
         }
@@ -268,6 +269,7 @@ impl Stage for SpaceCarving {
                             views: k,
                             spec: *spec,
                             grid: carve(spec, &subset, p.tolerance_voxels * spec.voxel),
+                            probabilities: None,
                         }
                     })
                     .collect();

@@ -3,15 +3,18 @@
 //!
 //! Every reconstruction method outputs the same `reconstructions` table — object_id,
 //! category, method, views, the grid box (size, origin_x/y/z, voxel_m), grid (bit-packed)
-//! and occupied — so `metrics` compares any set of methods side by side.
+//! and occupied — so `metrics` compares any set of methods side by side. Learned methods
+//! add `probabilities` (list<f32> of m³ per row, indexed [z][y][x]), from which `metrics`
+//! finds the best threshold.
 
 pub mod baselines;
 pub mod metrics;
 
 use std::collections::BTreeMap;
 
+use arrow_array::types::Float32Type;
 use arrow_array::{BinaryArray, RecordBatch, StringArray, UInt32Array};
-use volgrasp_api::{Inputs, StageError, TableBuilder, column};
+use volgrasp_api::{Inputs, StageError, TableBuilder, column, list_column};
 use volgrasp_geometry::{GridSpec, VoxelGrid};
 use volgrasp_voxels::GridBoxColumns;
 
@@ -33,11 +36,28 @@ pub struct Reconstruction {
     pub views: usize,
     pub spec: GridSpec,
     pub grid: VoxelGrid,
+    /// Occupancy probabilities, m³ indexed [z][y][x], for methods that have them.
+    pub probabilities: Option<Vec<f32>>,
 }
 
+/// The grid of voxels whose probability exceeds `threshold`.
+pub fn threshold_grid(probabilities: &[f32], size: usize, threshold: f32) -> VoxelGrid {
+    let mut grid = VoxelGrid::new(size);
+    for (i, _) in probabilities
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| **p > threshold)
+    {
+        grid.set(i % size, i / size % size, i / (size * size));
+    }
+    grid
+}
+
+/// The `reconstructions` table of `rows`; with a `probabilities` column when every row
+/// has them.
 pub fn table(rows: &[Reconstruction]) -> Result<RecordBatch, StageError> {
     let specs: Vec<GridSpec> = rows.iter().map(|r| r.spec).collect();
-    TableBuilder::new()
+    let builder = TableBuilder::new()
         .column(
             "object_id",
             StringArray::from_iter_values(rows.iter().map(|r| &r.object_id)),
@@ -62,8 +82,15 @@ pub fn table(rows: &[Reconstruction]) -> Result<RecordBatch, StageError> {
         .column(
             "occupied",
             UInt32Array::from_iter_values(rows.iter().map(|r| r.grid.count() as u32)),
-        )
-        .build()
+        );
+    let probabilities: Option<Vec<Vec<f32>>> =
+        rows.iter().map(|r| r.probabilities.clone()).collect();
+    match probabilities {
+        Some(p) if !rows.is_empty() => builder
+            .column("probabilities", list_column::<Float32Type>(&p))
+            .build(),
+        _ => builder.build(),
+    }
 }
 
 /// The objects to reconstruct: those whose split (the `split` input) is in `subsets`,

@@ -5,9 +5,13 @@
 
 use std::collections::BTreeMap;
 
-use arrow_array::{Float64Array, StringArray, UInt32Array};
+use arrow_array::types::Float32Type;
+use arrow_array::{Float64Array, ListArray, StringArray, UInt32Array};
 use serde::{Deserialize, Serialize};
-use volgrasp_api::{Context, Inputs, Outputs, Slot, Stage, StageError, TableBuilder, column};
+use volgrasp_api::{
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
+    list_values,
+};
 use volgrasp_geometry::VoxelGrid;
 
 /// The paper's three scores for one object.
@@ -38,9 +42,26 @@ pub fn scores(predicted: &VoxelGrid, truth: &VoxelGrid) -> Scores {
     }
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct MetricsParams {}
+pub struct MetricsParams {
+    /// Occupancy threshold for methods that output probabilities: a voxel is occupied
+    /// when its probability exceeds it.
+    pub threshold: f32,
+    /// Candidate thresholds for the separately labelled `iou_best_threshold` column: per
+    /// method and view count, the one with the highest mean IoU over the objects, as
+    /// other papers report it.
+    pub best_of: Vec<f32>,
+}
+
+impl Default for MetricsParams {
+    fn default() -> Self {
+        MetricsParams {
+            threshold: 0.5,
+            best_of: vec![0.2, 0.3, 0.4, 0.5],
+        }
+    }
+}
 
 pub struct Metrics;
 
@@ -52,13 +73,17 @@ struct Row {
     scores: Scores,
     volume: f64,
     true_volume: f64,
+    /// IoU at each of the `best_of` thresholds (empty without probabilities).
+    candidate_ious: Vec<f64>,
+    best_threshold: f64,
+    best_iou: f64,
 }
 
 impl Stage for Metrics {
     type Params = MetricsParams;
     const KIND: &'static str = "metrics";
-    const VERSION: u32 = 1;
-    const DOC: &'static str = "IoU, hit rate and accuracy (the paper's definitions) and the volume in cm3 with its relative error, per method, object and view count, against the solid ground truth; and their means per method, category and view count.";
+    const VERSION: u32 = 2;
+    const DOC: &'static str = "IoU, hit rate and accuracy (the paper's definitions) and the volume in cm3 with its relative error, per method, object and view count, against the solid ground truth; and their means per method, category and view count. Methods with probabilities are thresholded at `threshold`, and also scored at their best threshold (labelled separately).";
     const INPUTS: &'static [Slot] = &[
         Slot::many(
             "reconstructions",
@@ -69,17 +94,34 @@ impl Stage for Metrics {
     const OUTPUTS: &'static [Slot] = &[
         Slot::new(
             "per_object",
-            "method, object_id, category, views, iou, hit_rate, accuracy, volume_cm3, true_volume_cm3, volume_error",
+            "method, object_id, category, views, iou, hit_rate, accuracy, volume_cm3, true_volume_cm3, volume_error, best_threshold, iou_best_threshold (NaN without probabilities)",
         ),
         Slot::new(
             "by_category",
-            "method, category (`all` pools them), views, objects, and the means of iou, hit_rate, accuracy, volume_error",
+            "method, category (`all` pools them), views, objects, and the means of iou, hit_rate, accuracy, volume_error, iou_best_threshold",
         ),
     ];
 
+    fn validate(&self, p: &MetricsParams) -> Result<(), ParamError> {
+        let in_range = |t: f32| t > 0.0 && t < 1.0;
+        if !in_range(p.threshold) {
+            return Err(ParamError::new(
+                "threshold",
+                "must lie strictly between 0 and 1",
+            ));
+        }
+        if p.best_of.is_empty() || !p.best_of.iter().all(|&t| in_range(t)) {
+            return Err(ParamError::new(
+                "best_of",
+                "list one or more thresholds strictly between 0 and 1",
+            ));
+        }
+        Ok(())
+    }
+
     fn run(
         &self,
-        _: &MetricsParams,
+        p: &MetricsParams,
         inputs: &Inputs,
         ctx: &Context,
     ) -> Result<Outputs, StageError> {
@@ -96,6 +138,10 @@ impl Stage for Metrics {
             let categories = column::<StringArray>(table, "category")?;
             let methods = column::<StringArray>(table, "method")?;
             let views = column::<UInt32Array>(table, "views")?;
+            let probabilities = match table.column_by_name("probabilities") {
+                Some(_) => Some(column::<ListArray>(table, "probabilities")?),
+                None => None,
+            };
             for r in 0..table.num_rows() {
                 let id = ids.value(r);
                 let t = *truth.get(id).ok_or_else(|| {
@@ -103,10 +149,27 @@ impl Stage for Metrics {
                         "object `{id}` was reconstructed but has no ground truth"
                     ))
                 })?;
-                let (predicted, true_grid) = (
-                    volgrasp_voxels::read_grid(table, r)?,
-                    volgrasp_voxels::read_grid(truth_table, t)?,
-                );
+                let true_grid = volgrasp_voxels::read_grid(truth_table, t)?;
+                let (predicted, candidate_ious) = match probabilities {
+                    Some(list) => {
+                        let values = list_values::<Float32Type>(list, r)?;
+                        let size = true_grid.size();
+                        if values.len() != size * size * size {
+                            return Err(StageError::msg(format!(
+                                "object `{id}`: {} probabilities for a {size}³ grid",
+                                values.len()
+                            )));
+                        }
+                        let at = |t: f32| crate::threshold_grid(values, size, t);
+                        let ious = p
+                            .best_of
+                            .iter()
+                            .map(|&t| scores(&at(t), &true_grid).iou)
+                            .collect();
+                        (at(p.threshold), ious)
+                    }
+                    None => (volgrasp_voxels::read_grid(table, r)?, Vec::new()),
+                };
                 if predicted.size() != true_grid.size() {
                     return Err(StageError::msg(format!(
                         "object `{id}`: a {}³ reconstruction against a {}³ ground truth",
@@ -123,9 +186,13 @@ impl Stage for Metrics {
                     scores: scores(&predicted, &true_grid),
                     volume: predicted.count() as f64 * voxel_cm3,
                     true_volume: true_grid.count() as f64 * voxel_cm3,
+                    candidate_ious,
+                    best_threshold: f64::NAN,
+                    best_iou: f64::NAN,
                 });
             }
         }
+        choose_best_thresholds(&mut rows, &p.best_of);
         let error = |r: &Row| {
             if r.true_volume > 0.0 {
                 (r.volume - r.true_volume) / r.true_volume
@@ -174,6 +241,14 @@ impl Stage for Metrics {
                 "volume_error",
                 Float64Array::from_iter_values(rows.iter().map(error)),
             )
+            .column(
+                "best_threshold",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.best_threshold)),
+            )
+            .column(
+                "iou_best_threshold",
+                Float64Array::from_iter_values(rows.iter().map(|r| r.best_iou)),
+            )
             .build()?;
 
         // Means per (method, category, views), and pooled over categories as `all`.
@@ -190,7 +265,10 @@ impl Stage for Metrics {
         }
         let mean = |g: &[&Row], f: &dyn Fn(&Row) -> f64| {
             let values: Vec<f64> = g.iter().map(|r| f(r)).filter(|v| v.is_finite()).collect();
-            values.iter().sum::<f64>() / values.len().max(1) as f64
+            if values.is_empty() {
+                return f64::NAN;
+            }
+            values.iter().sum::<f64>() / values.len() as f64
         };
         let keys: Vec<&(String, String, u32)> = groups.keys().collect();
         let column_of = |f: &dyn Fn(&Row) -> f64| {
@@ -217,6 +295,7 @@ impl Stage for Metrics {
             .column("hit_rate", column_of(&|r| r.scores.hit_rate))
             .column("accuracy", column_of(&|r| r.scores.accuracy))
             .column("volume_error", column_of(&error))
+            .column("iou_best_threshold", column_of(&|r| r.best_iou))
             .build()?;
 
         // One line per method: pooled IoU / hit rate / accuracy by view count.
@@ -241,6 +320,35 @@ impl Stage for Metrics {
             ));
         }
         Ok(outputs)
+    }
+}
+
+/// For each (method, views) with probabilities, the threshold of `candidates` with the
+/// highest mean IoU, and each row's IoU there.
+fn choose_best_thresholds(rows: &mut [Row], candidates: &[f32]) {
+    let mut groups: BTreeMap<(String, u32), Vec<usize>> = BTreeMap::new();
+    for (i, r) in rows.iter().enumerate() {
+        if !r.candidate_ious.is_empty() {
+            groups
+                .entry((r.method.clone(), r.views))
+                .or_default()
+                .push(i);
+        }
+    }
+    for members in groups.values() {
+        let total = |c: usize| {
+            members
+                .iter()
+                .map(|&i| rows[i].candidate_ious[c])
+                .sum::<f64>()
+        };
+        let best = (0..candidates.len())
+            .max_by(|&a, &b| total(a).total_cmp(&total(b)))
+            .expect("at least one candidate threshold");
+        for &i in members {
+            rows[i].best_threshold = candidates[best] as f64;
+            rows[i].best_iou = rows[i].candidate_ious[best];
+        }
     }
 }
 

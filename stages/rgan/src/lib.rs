@@ -1,0 +1,25 @@
+//! The R-GAN of the paper (§II-A) on burn: a recurrent generator that reconstructs a solid
+//! occupancy grid from 1..n partial views, trained against a discriminator; its ablations
+//! and the 3D-R2N2-style baseline share the code, selected by `aggregation`.
+//!
+//! - [`model`]: the networks and their shapes;
+//! - [`train`]: the `rgan.train` stage (losses, Adam, checkpoints, the training log);
+//! - [`reconstruct`]: the `reconstruct` stage, which outputs the shared
+//!   `reconstructions` table with probabilities;
+//! - `record`: networks as reproducible bytes (the `model` table);
+//! - `data`: grids to tensors and back.
+//!
+//! The networks run on burn's pure-Rust `flex` CPU backend, or on a GPU through wgpu with
+//! the `wgpu` cargo feature; pipelines do not change.
+
+mod data;
+pub mod model;
+pub mod reconstruct;
+mod record;
+pub mod train;
+
+pub use data::{Example, examples};
+pub use model::{Aggregation, Discriminator, Generator, NetworkConfig};
+pub use reconstruct::Reconstruct;
+pub use record::{init_networks, load_generator, model_table};
+pub use train::{RganTrain, TrainParams, compute_device, mean_iou, train};

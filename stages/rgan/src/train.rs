@@ -1,0 +1,650 @@
+//! `rgan.train`: the generator and discriminator trained together, as the paper's eq. (4)
+//! and a weighted reconstruction loss say, with per-epoch checkpoints.
+
+use std::fs;
+use std::path::Path;
+use std::time::Instant;
+
+use arrow_array::{Float64Array, RecordBatch, UInt32Array};
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor};
+use rand::RngExt;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder};
+use volgrasp_reconstruction::metrics::scores;
+use volgrasp_reconstruction::{selected, threshold_grid};
+
+use crate::data::{Example, Sample, Symmetry, examples, predict, truth_tensor, views_tensor};
+use crate::model::{Aggregation, Discriminator, Generator, NetworkConfig};
+use crate::record::{from_bytes, init_networks, model_table, to_bytes};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainParams {
+    /// Base channel width w (encoder w…8w, decoder 8w…w, discriminator w…8w). 16 gives
+    /// the paper-scale network of about 5 M generator parameters; 8 a 1.4 M one that
+    /// trains in minutes on a laptop CPU.
+    pub width: usize,
+    /// Each view's feature size after the two fully connected layers.
+    pub latent: usize,
+    /// The LSTM's hidden size (a multiple of 8).
+    pub hidden: usize,
+    /// `lstm` (the R-GAN), `mean` (mean pooling over views, an ablation) or `gru3d`
+    /// (the 3D-R2N2-style convolutional GRU baseline).
+    pub aggregation: Aggregation,
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Each batch sees a random number of views from 1 to this, in random order, so one
+    /// model serves every view count. 1 trains a single-view model.
+    pub max_views: usize,
+    /// Adam's step size for the generator, at the first epoch; both step sizes then follow a
+    /// cosine down to 5 % of it at the last, which settles the final weights.
+    pub learning_rate: f64,
+    /// Adam's step size for the discriminator.
+    pub discriminator_learning_rate: f64,
+    /// The weight of the adversarial term of eq. (4); 0 trains the generator alone (and no
+    /// discriminator).
+    pub adversarial_weight: f64,
+    /// How much more a missed occupied voxel costs than a false one in the reconstruction
+    /// loss: occupied voxels are the minority of a grid.
+    pub occupied_weight: f64,
+    /// Show each training object under a random one of the eight symmetries of the grid
+    /// that keep the vertical axis (its views and solid alike): more shapes from few objects.
+    pub augment: bool,
+    /// Splits to train on.
+    pub train_on: Vec<String>,
+    /// Splits whose IoU (at `max_views` views, threshold 0.5) the log reports after each
+    /// epoch. It is only watched: nothing is selected by it.
+    pub validate_on: Vec<String>,
+}
+
+impl Default for TrainParams {
+    fn default() -> Self {
+        TrainParams {
+            width: 16,
+            latent: 512,
+            hidden: 512,
+            aggregation: Aggregation::Lstm,
+            epochs: 40,
+            batch_size: 8,
+            max_views: 5,
+            learning_rate: 1e-3,
+            discriminator_learning_rate: 1e-4,
+            adversarial_weight: 0.05,
+            occupied_weight: 2.0,
+            augment: true,
+            train_on: vec!["train".into()],
+            validate_on: vec!["test".into()],
+        }
+    }
+}
+
+impl TrainParams {
+    pub fn network(&self, size: usize) -> NetworkConfig {
+        NetworkConfig {
+            size,
+            width: self.width,
+            latent: self.latent,
+            hidden: self.hidden,
+            aggregation: self.aggregation,
+        }
+    }
+}
+
+/// One line of the training log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochLog {
+    pub epoch: u32,
+    /// Mean weighted binary cross-entropy per voxel.
+    pub reconstruction_loss: f64,
+    /// Mean of eq. (4) as the generator sees it: mean D(Y) − mean D(Ŷ).
+    pub adversarial_loss: f64,
+    /// Mean D(Ŷ) − mean D(Y), which the discriminator minimises.
+    pub discriminator_loss: f64,
+    pub validation_iou: f64,
+}
+
+pub struct Trained {
+    pub config: NetworkConfig,
+    pub generator: Generator,
+    pub discriminator: Option<Discriminator>,
+    pub log: Vec<EpochLog>,
+}
+
+pub struct RganTrain;
+
+impl Stage for RganTrain {
+    type Params = TrainParams;
+    const KIND: &'static str = "rgan.train";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Trains the R-GAN (or, by `aggregation`, its mean-pooling ablation or the 3D-R2N2 baseline) on the training objects' partial views: weighted BCE plus the adversarial term of eq. (4), Adam, 1..max_views views per batch; checkpoints after each epoch so an interrupted training resumes.";
+    const INPUTS: &'static [Slot] = &[
+        Slot::new(
+            "partials",
+            "the `grids` table of a `partials` stage: the inputs X_i",
+        ),
+        Slot::new(
+            "targets",
+            "the `grids` table of a `voxels` stage: the solids Y",
+        ),
+        Slot::new("split", "the `split` table of a `split` stage"),
+    ];
+    const OUTPUTS: &'static [Slot] = &[
+        Slot::new(
+            "model",
+            "network (generator, discriminator), config (JSON), parameters, record (burnpack bytes)",
+        ),
+        Slot::new(
+            "log",
+            "epoch, reconstruction_loss, adversarial_loss, discriminator_loss, validation_iou",
+        ),
+    ];
+
+    fn validate(&self, p: &TrainParams) -> Result<(), ParamError> {
+        let positive = [
+            ("width", p.width),
+            ("latent", p.latent),
+            ("epochs", p.epochs),
+            ("batch_size", p.batch_size),
+            ("max_views", p.max_views),
+        ];
+        for (name, value) in positive {
+            if value == 0 {
+                return Err(ParamError::new(name, "must be at least 1"));
+            }
+        }
+        if p.hidden == 0 || p.hidden % 8 != 0 {
+            return Err(ParamError::new(
+                "hidden",
+                format!("{} is not a positive multiple of 8", p.hidden),
+            ));
+        }
+        let rates = [
+            ("learning_rate", p.learning_rate),
+            ("discriminator_learning_rate", p.discriminator_learning_rate),
+            ("occupied_weight", p.occupied_weight),
+        ];
+        for (name, value) in rates {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ParamError::new(name, "must be a positive number"));
+            }
+        }
+        if !(p.adversarial_weight.is_finite() && p.adversarial_weight >= 0.0) {
+            return Err(ParamError::new(
+                "adversarial_weight",
+                "must be 0 (no discriminator) or positive",
+            ));
+        }
+        for (name, splits) in [("train_on", &p.train_on), ("validate_on", &p.validate_on)] {
+            if let Some(s) = splits
+                .iter()
+                .find(|s| !["train", "test", "unseen"].contains(&s.as_str()))
+            {
+                return Err(ParamError::new(
+                    name,
+                    format!("`{s}` is not a split (train, test, unseen)"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn run(&self, p: &TrainParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
+        let partials = inputs.get("partials")?;
+        let targets = inputs.get("targets")?;
+        let train_set = examples(partials, targets, &selected(inputs, &p.train_on)?)?;
+        let validation = examples(partials, targets, &selected(inputs, &p.validate_on)?)?;
+        let Some(first) = train_set.first() else {
+            return Err(StageError::msg(format!(
+                "the split has no objects in {:?} to train on",
+                p.train_on
+            )));
+        };
+        let config = p.network(first.truth.size());
+        config.validate().map_err(StageError::msg)?;
+        let started = Instant::now();
+        let trained = train(p, &config, &train_set, &validation, ctx, None)?;
+        let last = trained.log.last().expect("at least one epoch");
+        let summary = format!(
+            "{} ({} generator parameters) trained {} epochs on {} objects in {:.0} s: reconstruction loss {:.4}, validation IoU {:.1} %",
+            config.aggregation.name(),
+            trained.generator.num_params(),
+            p.epochs,
+            train_set.len(),
+            started.elapsed().as_secs_f64(),
+            last.reconstruction_loss,
+            100.0 * last.validation_iou
+        );
+        Ok(Outputs::new()
+            .with(
+                "model",
+                model_table(
+                    &trained.config,
+                    &trained.generator,
+                    trained.discriminator.as_ref(),
+                )?,
+            )
+            .with("log", log_table(&trained.log)?)
+            .summary(summary))
+    }
+}
+
+/// The device the networks run on: burn's pure-Rust CPU backend, or the GPU with the
+/// `wgpu` feature.
+pub fn compute_device() -> Device {
+    #[cfg(feature = "wgpu")]
+    {
+        Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
+    }
+    #[cfg(not(feature = "wgpu"))]
+    {
+        Device::flex()
+    }
+}
+
+/// Voxel-wise binary cross-entropy on logits, occupied voxels weighted `occupied_weight`:
+/// −[w·y·log σ(z) + (1−y)·log(1−σ(z))] = (1−y)·z + (1 + (w−1)·y)·softplus(−z), with
+/// softplus(−z) = log(1 + e^−|z|) + max(−z, 0) so that no exponential overflows.
+fn weighted_bce(logits: Tensor<4>, truth: Tensor<4>, occupied_weight: f64) -> Tensor<1> {
+    let softplus_neg =
+        logits.clone().abs().neg().exp().log1p() + logits.clone().neg().clamp_min(0.0);
+    let weight = truth
+        .clone()
+        .mul_scalar(occupied_weight - 1.0)
+        .add_scalar(1.0);
+    (truth.neg().add_scalar(1.0) * logits + weight * softplus_neg).mean()
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    t.into_scalar::<f32>() as f64
+}
+
+struct Optimizers {
+    generator: ModuleOptimizer,
+    discriminator: ModuleOptimizer,
+}
+
+fn adam() -> ModuleOptimizer {
+    // β1 = 0.5 as GANs are usually trained; ε as in PyTorch rather than burn's 1e-5.
+    AdamConfig::new().with_beta_1(0.5).with_epsilon(1e-8).init()
+}
+
+/// Trains for `p.epochs` epochs, resuming from the context's checkpoint when there is
+/// one. `stop_after` ends the training after that many epochs as an interruption would,
+/// leaving its checkpoint behind (for tests).
+pub fn train(
+    p: &TrainParams,
+    config: &NetworkConfig,
+    train_set: &[Example],
+    validation: &[Example],
+    ctx: &Context,
+    stop_after: Option<usize>,
+) -> Result<Trained, StageError> {
+    let device = compute_device().autodiff();
+    let (mut generator, mut discriminator) = init_networks(config, ctx.seed(), &device);
+    let mut optimizers = Optimizers {
+        generator: adam(),
+        discriminator: adam(),
+    };
+    let mut log = Vec::new();
+    let adversarial = p.adversarial_weight > 0.0;
+    let checkpoint = ctx.checkpoints().map(|dir| dir.join("training.ckpt"));
+    if let Some(path) = &checkpoint
+        && path.exists()
+    {
+        let fresh = Optimizers {
+            generator: adam(),
+            discriminator: adam(),
+        };
+        match read_checkpoint(path, generator.clone(), discriminator.clone(), fresh) {
+            Ok(resumed) => {
+                (generator, discriminator, optimizers, log) = resumed;
+                ctx.note(&format!("resuming after epoch {}", log.len()));
+            }
+            Err(e) => ctx.warn(&format!("{e}; training starts over")),
+        }
+    }
+
+    let steps_per_epoch = train_set.len().div_ceil(p.batch_size);
+    let progress = ctx.progress(
+        "steps",
+        ((p.epochs - log.len().min(p.epochs)) * steps_per_epoch) as u64,
+    );
+    while log.len() < p.epochs {
+        let epoch = log.len() as u32 + 1;
+        let decay = cosine_decay(log.len(), p.epochs);
+        let mut rng = ctx.rng(&[b"rgan.train epoch", &epoch.to_le_bytes()]);
+        let mut order: Vec<usize> = (0..train_set.len()).collect();
+        order.shuffle(&mut rng);
+        let (mut reconstruction_sum, mut adversarial_sum, mut discriminator_sum) = (0.0, 0.0, 0.0);
+        for chunk in order.chunks(p.batch_size) {
+            ctx.check_cancelled()?;
+            let fewest = chunk.iter().map(|&i| train_set[i].views.len()).min();
+            let views = rng.random_range(1..=p.max_views.min(fewest.unwrap_or(1)));
+            let batch: Vec<Sample> = chunk
+                .iter()
+                .map(|&i| {
+                    let mut all: Vec<usize> = (0..train_set[i].views.len()).collect();
+                    let (picked, _) = all.partial_shuffle(&mut rng, views);
+                    let symmetry = if p.augment {
+                        Symmetry::nth(rng.random_range(0..Symmetry::ALL))
+                    } else {
+                        Symmetry::default()
+                    };
+                    Sample {
+                        example: &train_set[i],
+                        views: picked.to_vec(),
+                        symmetry,
+                    }
+                })
+                .collect();
+            let x = views_tensor(&batch, &device);
+            let y = truth_tensor(&batch, &device);
+
+            let logits = generator.logits(x);
+            let reconstruction = weighted_bce(logits.clone(), y.clone(), p.occupied_weight);
+            reconstruction_sum += scalar(reconstruction.clone());
+            let loss = if adversarial {
+                let fake = sigmoid(logits.clone()).detach();
+                let d_loss =
+                    discriminator.forward(fake).mean() - discriminator.forward(y.clone()).mean();
+                discriminator_sum += scalar(d_loss.clone());
+                let grads = GradientsParams::from_grads(d_loss.backward(), &discriminator);
+                discriminator = optimizers.discriminator.step(
+                    p.discriminator_learning_rate * decay,
+                    discriminator,
+                    grads,
+                );
+                let real = discriminator.forward(y).mean().detach();
+                let adversarial_loss = real - discriminator.forward(sigmoid(logits)).mean();
+                adversarial_sum += scalar(adversarial_loss.clone());
+                reconstruction + adversarial_loss.mul_scalar(p.adversarial_weight)
+            } else {
+                reconstruction
+            };
+            let grads = GradientsParams::from_grads(loss.backward(), &generator);
+            generator = optimizers.generator.step(p.learning_rate, generator, grads);
+            progress.advance(1);
+        }
+        let n = steps_per_epoch as f64;
+        let entry = EpochLog {
+            epoch,
+            reconstruction_loss: reconstruction_sum / n,
+            adversarial_loss: adversarial_sum / n,
+            discriminator_loss: discriminator_sum / n,
+            validation_iou: mean_iou(&generator.valid(), validation, p.max_views, p.batch_size)?,
+        };
+        ctx.note(&format!(
+            "epoch {epoch}/{}: reconstruction {:.4}, adversarial {:+.4}, discriminator {:+.4}, validation IoU {:.1} %",
+            p.epochs,
+            entry.reconstruction_loss,
+            entry.adversarial_loss,
+            entry.discriminator_loss,
+            100.0 * entry.validation_iou
+        ));
+        log.push(entry);
+        if let Some(path) = &checkpoint {
+            write_checkpoint(path, &generator, &discriminator, &optimizers, &log)?;
+        }
+        if stop_after == Some(log.len()) && log.len() < p.epochs {
+            return Err(StageError::Cancelled);
+        }
+    }
+    Ok(Trained {
+        config: *config,
+        generator: generator.valid(),
+        discriminator: adversarial.then(|| discriminator.valid()),
+        log,
+    })
+}
+
+/// The step-size factor of epoch `done + 1` of `epochs`: 1 at the first, 0.05 at the last.
+fn cosine_decay(done: usize, epochs: usize) -> f64 {
+    let t = done as f64 / (epochs.max(2) - 1) as f64;
+    0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+/// Mean IoU at threshold 0.5 of `examples` reconstructed from `views` evenly spread views.
+pub fn mean_iou(
+    generator: &Generator,
+    examples: &[Example],
+    views: usize,
+    batch_size: usize,
+) -> Result<f64, StageError> {
+    if examples.is_empty() {
+        return Ok(f64::NAN);
+    }
+    let all: Vec<&Example> = examples.iter().collect();
+    let predicted = predict(generator, &all, views, batch_size, &compute_device())?;
+    let total: f64 = examples
+        .iter()
+        .zip(&predicted)
+        .map(|(example, p)| {
+            let grid = threshold_grid(p, example.truth.size(), 0.5);
+            scores(&grid, &example.truth).iou
+        })
+        .sum();
+    Ok(total / examples.len() as f64)
+}
+
+fn log_table(log: &[EpochLog]) -> Result<RecordBatch, StageError> {
+    let each = |f: fn(&EpochLog) -> f64| Float64Array::from_iter_values(log.iter().map(f));
+    TableBuilder::new()
+        .column(
+            "epoch",
+            UInt32Array::from_iter_values(log.iter().map(|e| e.epoch)),
+        )
+        .column("reconstruction_loss", each(|e| e.reconstruction_loss))
+        .column("adversarial_loss", each(|e| e.adversarial_loss))
+        .column("discriminator_loss", each(|e| e.discriminator_loss))
+        .column("validation_iou", each(|e| e.validation_iou))
+        .build()
+}
+
+// A checkpoint: a magic line, then length-prefixed sections (generator, discriminator,
+// their optimizer states, the log as JSON), then the blake3 hash of all that.
+const MAGIC: &[u8] = b"volgrasp rgan.train checkpoint 1\n";
+
+fn write_checkpoint(
+    path: &Path,
+    generator: &Generator,
+    discriminator: &Discriminator,
+    optimizers: &Optimizers,
+    log: &[EpochLog],
+) -> Result<(), StageError> {
+    let optimizer_bytes = |o: &ModuleOptimizer| {
+        o.into_bytes()
+            .map(|b| b.to_vec())
+            .map_err(|e| StageError::msg(format!("cannot serialise the optimizer: {e}")))
+    };
+    let sections = [
+        to_bytes(generator)?,
+        to_bytes(discriminator)?,
+        optimizer_bytes(&optimizers.generator)?,
+        optimizer_bytes(&optimizers.discriminator)?,
+        serde_json::to_vec(log).expect("the log serialises"),
+    ];
+    let mut bytes = MAGIC.to_vec();
+    for s in &sections {
+        bytes.extend_from_slice(&(s.len() as u64).to_le_bytes());
+        bytes.extend_from_slice(s);
+    }
+    let hash = blake3::hash(&bytes);
+    bytes.extend_from_slice(hash.as_bytes());
+    let io = |e: std::io::Error| {
+        StageError::msg(format!("cannot write checkpoint {}: {e}", path.display()))
+    };
+    let dir = path.parent().expect("checkpoint files live in a folder");
+    fs::create_dir_all(dir).map_err(io)?;
+    let temp = path.with_extension("tmp");
+    fs::write(&temp, &bytes).map_err(io)?;
+    fs::rename(&temp, path).map_err(io)
+}
+
+type Resumed = (Generator, Discriminator, Optimizers, Vec<EpochLog>);
+
+/// The training state saved in `path`, loaded into the given networks and optimizers.
+fn read_checkpoint(
+    path: &Path,
+    generator: Generator,
+    discriminator: Discriminator,
+    optimizers: Optimizers,
+) -> Result<Resumed, StageError> {
+    let what = format!("checkpoint {}", path.display());
+    let bytes = fs::read(path).map_err(|e| StageError::msg(format!("cannot read {what}: {e}")))?;
+    let sections = split_checkpoint(&bytes)
+        .ok_or_else(|| StageError::msg(format!("{what} is truncated or corrupt")))?;
+    let generator = from_bytes(generator, sections[0], &what)?;
+    let discriminator = from_bytes(discriminator, sections[1], &what)?;
+    let optimizer = |o: ModuleOptimizer, b: &[u8]| {
+        o.from_bytes(burn::tensor::Bytes::from_bytes_vec(b.to_vec()))
+            .map_err(|e| StageError::msg(format!("{what}: optimizer state: {e}")))
+    };
+    let optimizers = Optimizers {
+        generator: optimizer(optimizers.generator, sections[2])?,
+        discriminator: optimizer(optimizers.discriminator, sections[3])?,
+    };
+    let log: Vec<EpochLog> = serde_json::from_slice(sections[4])
+        .map_err(|e| StageError::msg(format!("{what}: log: {e}")))?;
+    Ok((generator, discriminator, optimizers, log))
+}
+
+fn split_checkpoint(bytes: &[u8]) -> Option<Vec<&[u8]>> {
+    let (content, hash) = bytes.split_at_checked(bytes.len().checked_sub(32)?)?;
+    if blake3::hash(content).as_bytes() != hash {
+        return None;
+    }
+    let mut rest = content.strip_prefix(MAGIC)?;
+    let mut sections = Vec::new();
+    while !rest.is_empty() {
+        let (len, tail) = rest.split_at_checked(8)?;
+        let len = u64::from_le_bytes(len.try_into().ok()?) as usize;
+        let (section, tail) = tail.split_at_checked(len)?;
+        sections.push(section);
+        rest = tail;
+    }
+    (sections.len() == 5).then_some(sections)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use volgrasp_geometry::{GridSpec, VoxelGrid};
+
+    /// Boxes of different sizes and places; each view shows one face layer of the box
+    /// (what a depth camera on that side sees).
+    fn boxes(count: usize) -> Vec<Example> {
+        let m = 32;
+        (0..count)
+            .map(|i| {
+                let lo = [4 + 2 * i, 6 + i, 5 + 3 * (i % 3)];
+                let hi = [lo[0] + 10 + 2 * (i % 2), lo[1] + 14 - i, lo[2] + 12];
+                let inside = |x: usize, y: usize, z: usize| {
+                    (lo[0]..hi[0]).contains(&x)
+                        && (lo[1]..hi[1]).contains(&y)
+                        && (lo[2]..hi[2]).contains(&z)
+                };
+                let mut truth = VoxelGrid::new(m);
+                let mut front = VoxelGrid::new(m);
+                let mut side = VoxelGrid::new(m);
+                for z in 0..m {
+                    for y in 0..m {
+                        for x in 0..m {
+                            if inside(x, y, z) {
+                                truth.set(x, y, z);
+                                if x == lo[0] {
+                                    front.set(x, y, z);
+                                }
+                                if y == lo[1] {
+                                    side.set(x, y, z);
+                                }
+                            }
+                        }
+                    }
+                }
+                Example {
+                    object_id: format!("box{i}"),
+                    category: "boxes".into(),
+                    spec: GridSpec::centred(m, 0.32),
+                    views: vec![front, side],
+                    truth,
+                }
+            })
+            .collect()
+    }
+
+    fn tiny(epochs: usize, adversarial_weight: f64) -> TrainParams {
+        TrainParams {
+            width: 4,
+            latent: 32,
+            hidden: 64,
+            epochs,
+            batch_size: 2,
+            max_views: 2,
+            learning_rate: 3e-3,
+            adversarial_weight,
+            ..TrainParams::default()
+        }
+    }
+
+    fn model_bytes(t: &Trained) -> Vec<u8> {
+        let table = model_table(&t.config, &t.generator, t.discriminator.as_ref()).unwrap();
+        let records = volgrasp_api::column::<arrow_array::BinaryArray>(&table, "record").unwrap();
+        records.iter().flatten().flatten().copied().collect()
+    }
+
+    #[test]
+    fn a_tiny_model_overfits_a_handful_of_objects() {
+        let objects = boxes(4);
+        let p = TrainParams {
+            augment: false,
+            ..tiny(60, 0.0)
+        };
+        let config = p.network(32);
+        let t = train(&p, &config, &objects, &objects, &Context::quiet(1), None).unwrap();
+        let first = t.log.first().unwrap().reconstruction_loss;
+        let last = t.log.last().unwrap().reconstruction_loss;
+        assert!(last < 0.25 * first, "loss {first} → {last}");
+        let iou = mean_iou(&t.generator, &objects, 2, 4).unwrap();
+        assert!(iou > 0.9, "IoU on the training objects {iou}; {:?}", t.log);
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_weights_and_a_resumed_training_equals_a_whole_one() {
+        let objects = boxes(3);
+        let p = tiny(3, 0.05);
+        let config = p.network(32);
+        let whole = train(&p, &config, &objects, &objects, &Context::quiet(5), None).unwrap();
+        let again = train(&p, &config, &objects, &objects, &Context::quiet(5), None).unwrap();
+        assert!(model_bytes(&whole) == model_bytes(&again));
+        assert_eq!(whole.log, again.log);
+        let other = train(&p, &config, &objects, &objects, &Context::quiet(6), None).unwrap();
+        assert!(model_bytes(&whole) != model_bytes(&other));
+
+        let dir = tempfile::tempdir().unwrap();
+        let ctx = Context::quiet(5).with_checkpoints(dir.path());
+        let stopped = train(&p, &config, &objects, &objects, &ctx, Some(1));
+        assert!(matches!(stopped, Err(StageError::Cancelled)));
+        assert!(dir.path().join("training.ckpt").exists());
+        let resumed = train(&p, &config, &objects, &objects, &ctx, None).unwrap();
+        assert_eq!(resumed.log, whole.log);
+        assert!(model_bytes(&resumed) == model_bytes(&whole));
+    }
+
+    #[test]
+    fn a_corrupt_checkpoint_is_set_aside_and_training_starts_over() {
+        let objects = boxes(2);
+        let p = tiny(1, 0.05);
+        let config = p.network(32);
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("training.ckpt"), b"not a checkpoint").unwrap();
+        let ctx = Context::quiet(5).with_checkpoints(dir.path());
+        let t = train(&p, &config, &objects, &objects, &ctx, None).unwrap();
+        let fresh = train(&p, &config, &objects, &objects, &Context::quiet(5), None).unwrap();
+        assert_eq!(t.log, fresh.log);
+        assert!(model_bytes(&t) == model_bytes(&fresh));
+    }
+}
