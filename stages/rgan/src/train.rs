@@ -267,9 +267,15 @@ struct Optimizers {
     discriminator: ModuleOptimizer,
 }
 
-fn adam() -> ModuleOptimizer {
-    // β1 = 0.5 as GANs are usually trained; ε as in PyTorch rather than burn's 1e-5.
-    AdamConfig::new().with_beta_1(0.5).with_epsilon(1e-8).init()
+impl Optimizers {
+    fn new() -> Self {
+        // β1 = 0.5 as GANs are usually trained; ε as in PyTorch rather than burn's 1e-5.
+        let adam = || AdamConfig::new().with_beta_1(0.5).with_epsilon(1e-8).init();
+        Optimizers {
+            generator: adam(),
+            discriminator: adam(),
+        }
+    }
 }
 
 /// Trains for `p.epochs` epochs, resuming from the context's checkpoint when there is
@@ -285,21 +291,19 @@ pub fn train(
 ) -> Result<Trained, StageError> {
     let device = compute_device().autodiff();
     let (mut generator, mut discriminator) = init_networks(config, ctx.seed(), &device);
-    let mut optimizers = Optimizers {
-        generator: adam(),
-        discriminator: adam(),
-    };
+    let mut optimizers = Optimizers::new();
     let mut log = Vec::new();
     let adversarial = p.adversarial_weight > 0.0;
     let checkpoint = ctx.checkpoints().map(|dir| dir.join("training.ckpt"));
     if let Some(path) = &checkpoint
         && path.exists()
     {
-        let fresh = Optimizers {
-            generator: adam(),
-            discriminator: adam(),
-        };
-        match read_checkpoint(path, generator.clone(), discriminator.clone(), fresh) {
+        match read_checkpoint(
+            path,
+            generator.clone(),
+            discriminator.clone(),
+            Optimizers::new(),
+        ) {
             Ok(resumed) => {
                 (generator, discriminator, optimizers, log) = resumed;
                 ctx.note(&format!("resuming after epoch {}", log.len()));
