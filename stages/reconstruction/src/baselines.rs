@@ -13,7 +13,7 @@ use volgrasp_api::{
 };
 use volgrasp_geometry::{GridSpec, VoxelGrid};
 
-use crate::{Reconstruction, selected, table, view_subset};
+use crate::{Reconstruction, check_views_and_subset, selected, table, view_subset};
 
 /// Which objects and view counts a reconstruction stage produces.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -36,21 +36,7 @@ impl Default for ViewsParams {
 }
 
 fn validate_views(p: &ViewsParams) -> Result<(), ParamError> {
-    if p.views.is_empty() || p.views.contains(&0) {
-        return Err(ParamError::new(
-            "views",
-            "list at least one view count, each at least 1",
-        ));
-    }
-    for s in &p.subset {
-        if !["train", "test", "unseen"].contains(&s.as_str()) {
-            return Err(ParamError::new(
-                "subset",
-                format!("`{s}` is not a split (train, test, unseen)"),
-            ));
-        }
-    }
-    Ok(())
+    check_views_and_subset(&p.views, &p.subset)
 }
 
 const SPLIT: Slot = Slot::new("split", "the `split` table of a `split` stage");

@@ -14,7 +14,7 @@ use std::collections::BTreeMap;
 
 use arrow_array::types::Float32Type;
 use arrow_array::{BinaryArray, RecordBatch, StringArray, UInt32Array};
-use volgrasp_api::{Inputs, StageError, TableBuilder, column, list_column};
+use volgrasp_api::{Inputs, ParamError, StageError, TableBuilder, column, list_column};
 use volgrasp_geometry::{GridSpec, VoxelGrid};
 use volgrasp_voxels::GridBoxColumns;
 
@@ -91,6 +91,31 @@ pub fn table(rows: &[Reconstruction]) -> Result<RecordBatch, StageError> {
             .build(),
         _ => builder.build(),
     }
+}
+
+/// Refuses a `param` that names anything but the splits of a `split` stage.
+pub fn check_splits(param: &str, splits: &[String]) -> Result<(), ParamError> {
+    match splits
+        .iter()
+        .find(|s| !["train", "test", "unseen"].contains(&s.as_str()))
+    {
+        Some(s) => Err(ParamError::new(
+            param,
+            format!("`{s}` is not a split (train, test, unseen)"),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// The `views` and `subset` params that every reconstruction stage has.
+pub fn check_views_and_subset(views: &[usize], subset: &[String]) -> Result<(), ParamError> {
+    if views.is_empty() || views.contains(&0) {
+        return Err(ParamError::new(
+            "views",
+            "list at least one view count, each at least 1",
+        ));
+    }
+    check_splits("subset", subset)
 }
 
 /// The objects to reconstruct: those whose split (the `split` input) is in `subsets`,

@@ -22,4 +22,19 @@ pub use data::{Example, examples};
 pub use model::{Aggregation, Discriminator, Generator, NetworkConfig};
 pub use reconstruct::Reconstruct;
 pub use record::{init_networks, load_generator, model_table};
-pub use train::{RganTrain, TrainParams, compute_device, mean_iou, train};
+pub use train::{RganTrain, TrainParams, mean_iou, train};
+
+use burn::tensor::Device;
+
+/// The device the networks run on: burn's pure-Rust CPU backend, or the GPU with the
+/// `wgpu` feature.
+pub fn compute_device() -> Device {
+    #[cfg(feature = "wgpu")]
+    {
+        Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
+    }
+    #[cfg(not(feature = "wgpu"))]
+    {
+        Device::flex()
+    }
+}

@@ -2,11 +2,13 @@
 
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError};
-use volgrasp_reconstruction::{Reconstruction, selected, table, threshold_grid};
+use volgrasp_reconstruction::{
+    Reconstruction, check_views_and_subset, selected, table, threshold_grid,
+};
 
+use crate::compute_device;
 use crate::data::{Example, examples, predict};
 use crate::record::load_generator;
-use crate::train::compute_device;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -59,22 +61,7 @@ impl Stage for Reconstruct {
     )];
 
     fn validate(&self, p: &ReconstructParams) -> Result<(), ParamError> {
-        if p.views.is_empty() || p.views.contains(&0) {
-            return Err(ParamError::new(
-                "views",
-                "list at least one view count, each at least 1",
-            ));
-        }
-        if let Some(s) = p
-            .subset
-            .iter()
-            .find(|s| !["train", "test", "unseen"].contains(&s.as_str()))
-        {
-            return Err(ParamError::new(
-                "subset",
-                format!("`{s}` is not a split (train, test, unseen)"),
-            ));
-        }
+        check_views_and_subset(&p.views, &p.subset)?;
         if p.method.is_empty() {
             return Err(ParamError::new("method", "name the method"));
         }

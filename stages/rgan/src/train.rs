@@ -9,14 +9,15 @@ use arrow_array::{Float64Array, RecordBatch, UInt32Array};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::activation::sigmoid;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use rand::RngExt;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder};
 use volgrasp_reconstruction::metrics::scores;
-use volgrasp_reconstruction::{selected, threshold_grid};
+use volgrasp_reconstruction::{check_splits, selected, threshold_grid};
 
+use crate::compute_device;
 use crate::data::{Example, Sample, Symmetry, examples, predict, truth_tensor, views_tensor};
 use crate::model::{Aggregation, Discriminator, Generator, NetworkConfig};
 use crate::record::{from_bytes, init_networks, model_table, to_bytes};
@@ -178,18 +179,8 @@ impl Stage for RganTrain {
                 "must be 0 (no discriminator) or positive",
             ));
         }
-        for (name, splits) in [("train_on", &p.train_on), ("validate_on", &p.validate_on)] {
-            if let Some(s) = splits
-                .iter()
-                .find(|s| !["train", "test", "unseen"].contains(&s.as_str()))
-            {
-                return Err(ParamError::new(
-                    name,
-                    format!("`{s}` is not a split (train, test, unseen)"),
-                ));
-            }
-        }
-        Ok(())
+        check_splits("train_on", &p.train_on)?;
+        check_splits("validate_on", &p.validate_on)
     }
 
     fn run(&self, p: &TrainParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
@@ -229,19 +220,6 @@ impl Stage for RganTrain {
             )
             .with("log", log_table(&trained.log)?)
             .summary(summary))
-    }
-}
-
-/// The device the networks run on: burn's pure-Rust CPU backend, or the GPU with the
-/// `wgpu` feature.
-pub fn compute_device() -> Device {
-    #[cfg(feature = "wgpu")]
-    {
-        Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
-    }
-    #[cfg(not(feature = "wgpu"))]
-    {
-        Device::flex()
     }
 }
 
