@@ -108,21 +108,19 @@ fn main() {
         classes[full % classes.len()],
         classes[full_a % classes.len()]
     );
-    let (_, par_s) = timed(|| {
-        use rayon::prelude::*;
-        kb.par_iter()
-            .map(|c| {
-                match_one(&query, c, Alignment::None, 10, f64::INFINITY)
-                    .unwrap()
-                    .1
-            })
-            .collect::<Vec<_>>()
-    });
-    println!(
-        "no alignment, all distances, {} threads: {:8.1} ms",
-        rayon::current_num_threads(),
-        par_s * 1e3
-    );
+    for alignment in [Alignment::None, Alignment::PcaIcp] {
+        let (_, par_s) = timed(|| {
+            use rayon::prelude::*;
+            kb.par_iter()
+                .map(|c| match_one(&query, c, alignment, 10, f64::INFINITY).unwrap().1)
+                .collect::<Vec<_>>()
+        });
+        println!(
+            "{alignment:?}, all distances, {} threads: {:8.1} ms",
+            rayon::current_num_threads(),
+            par_s * 1e3
+        );
+    }
     indexing();
 }
 

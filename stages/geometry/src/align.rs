@@ -58,23 +58,27 @@ fn kabsch(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Isometry3<f64> {
 }
 
 /// Refines `b_to_a` by `iterations` of point-to-point ICP (each of the points `b` to its
-/// nearest point of `a`).
+/// nearest point of `a`). `b` is best in a spatially coherent order (see
+/// [`Indexed::ordered`]).
 pub fn icp(
     a: &Indexed,
     b: &[Vec3],
     mut b_to_a: Isometry3<f64>,
     iterations: usize,
 ) -> Isometry3<f64> {
+    let from: Vec<Vector3<f64>> = b.iter().map(|p| Vector3::new(p[0], p[1], p[2])).collect();
+    let mut moved = vec![[0.0; 3]; b.len()];
+    let mut nearest = vec![(0, 0.0); b.len()];
     for _ in 0..iterations {
-        let mut from = Vec::with_capacity(b.len());
-        let mut to = Vec::with_capacity(b.len());
-        for p in b {
-            let moved = b_to_a * Point3::new(p[0], p[1], p[2]);
-            let (i, _) = a.nearest_index(&[moved.x, moved.y, moved.z]);
-            let q = a.points[i];
-            from.push(Vector3::new(p[0], p[1], p[2]));
-            to.push(Vector3::new(q[0], q[1], q[2]));
+        for (m, p) in moved.iter_mut().zip(&from) {
+            let q = b_to_a * Point3::from(*p);
+            *m = [q.x, q.y, q.z];
         }
+        a.nearest_each(&moved, &mut nearest);
+        let to: Vec<Vector3<f64>> = nearest
+            .iter()
+            .map(|&(i, _)| Vector3::from(a.points[i]))
+            .collect();
         b_to_a = kabsch(&from, &to);
     }
     b_to_a
@@ -82,7 +86,8 @@ pub fn icp(
 
 /// The transform carrying `b` onto `a`, and the Chamfer distance after it. Hypotheses that
 /// cannot beat `bound` are dropped early; `None` when none can. ICP runs on every fourth
-/// point of `b` (the pose is settled long before the cloud is exhausted); the Chamfer
+/// point of `b` in tree order, an even subsample (the pose is settled long before the
+/// cloud is exhausted); the Chamfer
 /// distance that ranks the hypotheses uses every point.
 pub fn align(
     a: &Indexed,
@@ -91,7 +96,7 @@ pub fn align(
     bound: f64,
 ) -> Option<(Isometry3<f64>, f64)> {
     let (ca, cb) = (centroid(&a.points), centroid(&b.points));
-    let sparse: Vec<Vec3> = b.points.iter().step_by(4).copied().collect();
+    let sparse: Vec<Vec3> = b.ordered().iter().step_by(4).copied().collect();
     let (ea, eb) = (
         principal_axes(&a.points, &ca),
         principal_axes(&b.points, &cb),

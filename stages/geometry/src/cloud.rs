@@ -3,8 +3,8 @@
 //! both directions.
 
 use crate::mesh::{cross, dot, sub};
+use crate::nearest::Index;
 use crate::{GridSpec, Mesh, Vec3, VoxelGrid};
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Isometry3, Point3};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
@@ -90,35 +90,38 @@ pub fn sample_grid_surface(
         .collect()
 }
 
-/// A cloud with its KD-tree.
+/// A cloud with its nearest-neighbour index.
 pub struct Indexed {
+    /// The points in the order they were given.
     pub points: Vec<Vec3>,
-    tree: ImmutableKdTree<f64, 3>,
+    index: Index,
 }
 
 impl Indexed {
     pub fn new(points: Vec<Vec3>) -> Self {
-        let tree = ImmutableKdTree::new_from_slice(&points).expect("a KD-tree over a finite cloud");
-        Indexed { points, tree }
+        let index = Index::new(&points);
+        Indexed { points, index }
     }
 
     /// Squared distance from `p` to the nearest point of the cloud.
     pub fn nearest(&self, p: &Vec3) -> f64 {
-        self.tree
-            .query(p)
-            .nearest_one::<SquaredEuclidean<f64>>()
-            .execute()
-            .distance
+        self.index.nearest(p).1
     }
 
-    /// Index of and squared distance to the nearest point.
+    /// Index (into `points`) of and squared distance to the nearest point.
     pub fn nearest_index(&self, p: &Vec3) -> (usize, f64) {
-        let hit = self
-            .tree
-            .query(p)
-            .nearest_one::<SquaredEuclidean<f64>>()
-            .execute();
-        (hit.item as usize, hit.distance)
+        self.index.nearest(p)
+    }
+
+    /// The nearest point of each of `points` (see [`Index::nearest_each`]): much faster
+    /// than one at a time, above all when consecutive points are close.
+    pub fn nearest_each(&self, points: &[Vec3], nearest: &mut [(usize, f64)]) {
+        self.index.nearest_each(points, nearest)
+    }
+
+    /// The points in an order where neighbours are close in space.
+    pub fn ordered(&self) -> &[Vec3] {
+        self.index.ordered()
     }
 }
 
@@ -136,24 +139,21 @@ pub fn chamfer_bounded(
     b_to_a: &Isometry3<f64>,
     bound: f64,
 ) -> Option<f64> {
-    let a_to_b = b_to_a.inverse();
+    const CHUNK: usize = 64;
+    let (mut moved, mut nearest) = ([[0.0; 3]; CHUNK], [(0, 0.0); CHUNK]);
     let mut sum = 0.0;
-    for chunk in a.points.chunks(64) {
-        sum += chunk
-            .iter()
-            .map(|p| b.nearest(&apply(&a_to_b, p)))
-            .sum::<f64>();
-        if sum > bound {
-            return None;
-        }
-    }
-    for chunk in b.points.chunks(64) {
-        sum += chunk
-            .iter()
-            .map(|p| a.nearest(&apply(b_to_a, p)))
-            .sum::<f64>();
-        if sum > bound {
-            return None;
+    for (from, to, transform) in [(a, b, &b_to_a.inverse()), (b, a, b_to_a)] {
+        // In tree order, consecutive queries are close: the fast case of `nearest_each`.
+        for chunk in from.ordered().chunks(CHUNK) {
+            let n = chunk.len();
+            for (m, p) in moved.iter_mut().zip(chunk) {
+                *m = apply(transform, p);
+            }
+            to.nearest_each(&moved[..n], &mut nearest[..n]);
+            sum += nearest[..n].iter().map(|(_, d)| d).sum::<f64>();
+            if sum > bound {
+                return None;
+            }
         }
     }
     Some(sum)

@@ -10,6 +10,7 @@ pub mod export;
 pub mod grid;
 pub mod io;
 pub mod mesh;
+pub mod nearest;
 pub mod raster;
 pub mod shapes;
 pub mod voxelize;

@@ -335,7 +335,8 @@ pub struct GridChamfer;
 impl Stage for GridChamfer {
     type Params = GridChamferParams;
     const KIND: &'static str = "grid_chamfer";
-    const VERSION: u32 = 1;
+    // 2: Chamfer sums add the nearest distances in tree order.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Chamfer distance (eq. 6: sums of squared nearest-neighbour distances both ways) between each object's predicted and true grids, from `points` samples inside their surface voxels (occupied voxels with an empty face neighbour). Rows of one object in `predicted` (partial views) are united.";
     const INPUTS: &'static [Slot] = &[
         Slot::new("predicted", "a grids table: partials, a reconstruction"),
