@@ -112,7 +112,11 @@ fn main() {
         let (_, par_s) = timed(|| {
             use rayon::prelude::*;
             kb.par_iter()
-                .map(|c| match_one(&query, c, alignment, 10, f64::INFINITY).unwrap().1)
+                .map(|c| {
+                    match_one(&query, c, alignment, 10, f64::INFINITY)
+                        .unwrap()
+                        .1
+                })
                 .collect::<Vec<_>>()
         });
         println!(

@@ -130,10 +130,11 @@ impl Index {
         }
     }
 
-    /// The nearest neighbours of up to `BLOCK` points: their positions in tree order and
-    /// their squared distances.
+    /// The nearest neighbours of up to `BLOCK` points: their positions in tree order (as
+    /// u64, the width of an f64 lane, so that AVX2 blends them as vectors) and their
+    /// squared distances.
     #[inline(always)]
-    fn nearest_block(&self, block: &[Vec3]) -> ([u32; BLOCK], [f64; BLOCK]) {
+    fn nearest_block(&self, block: &[Vec3]) -> ([u64; BLOCK], [f64; BLOCK]) {
         // Lanes past the block's end repeat its first point.
         let mut q = [[0.0; BLOCK]; 3];
         let mut min = [f64::INFINITY; 3];
@@ -147,7 +148,7 @@ impl Index {
             }
         }
         let mut best = [f64::INFINITY; BLOCK];
-        let mut at = [0u32; BLOCK];
+        let mut at = [0u64; BLOCK];
         // Nodes still to visit. Each level pops one and pushes two, so the stack holds at
         // most one more than the depth, log2(n / LEAF) + 1: 64 covers any u32 count.
         let mut stack = [0u32; 64];
@@ -179,7 +180,7 @@ impl Index {
                         let d = dx * dx + dy * dy + dz * dz;
                         let closer = d < best[i];
                         best[i] = if closer { d } else { best[i] };
-                        at[i] = if closer { j } else { at[i] };
+                        at[i] = if closer { j as u64 } else { at[i] };
                     }
                 }
                 continue;
