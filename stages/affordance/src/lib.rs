@@ -465,8 +465,8 @@ pub fn match_one(
 impl Stage for Retrieve {
     type Params = RetrieveParams;
     const KIND: &'static str = "retrieve";
-    // 2: Chamfer sums add the nearest distances in tree order; ICP uses every fourth
-    // point in tree order.
+    // 2: Chamfer sums add the nearest distances in tree order; ICP runs on patches of
+    // points in tree order.
     const VERSION: u32 = 2;
     const DOC: &'static str = "For each query object (any voxel grids: ground truth, partial views, reconstructions) and task, the Chamfer distance of eq. 6 (sums of squared nearest-neighbour distances both ways) to every knowledge-base object offering that task, after rigid alignment; the top-k with the grasp carried into the query's frame. Queries whose category is a knowledge-base class also give retrieval accuracy.";
     const INPUTS: &'static [Slot] = &[

@@ -85,10 +85,11 @@ pub fn icp(
 }
 
 /// The transform carrying `b` onto `a`, and the Chamfer distance after it. Hypotheses that
-/// cannot beat `bound` are dropped early; `None` when none can. ICP runs on every fourth
-/// point of `b` in tree order, an even subsample (the pose is settled long before the
-/// cloud is exhausted); the Chamfer
-/// distance that ranks the hypotheses uses every point.
+/// cannot beat `bound` are dropped early; `None` when none can. ICP runs on a quarter of
+/// `b`, the first 8 of every 32 points in tree order: patches spread over the surface (the
+/// pose is settled long before the cloud is exhausted), each compact enough for one block
+/// of nearest-neighbour queries. The Chamfer distance that ranks the hypotheses uses every
+/// point.
 pub fn align(
     a: &Indexed,
     b: &Indexed,
@@ -96,7 +97,12 @@ pub fn align(
     bound: f64,
 ) -> Option<(Isometry3<f64>, f64)> {
     let (ca, cb) = (centroid(&a.points), centroid(&b.points));
-    let sparse: Vec<Vec3> = b.ordered().iter().step_by(4).copied().collect();
+    let sparse: Vec<Vec3> = b
+        .ordered()
+        .chunks(32)
+        .flat_map(|c| c.iter().take(8))
+        .copied()
+        .collect();
     let (ea, eb) = (
         principal_axes(&a.points, &ca),
         principal_axes(&b.points, &cb),
