@@ -14,11 +14,20 @@ d = pathlib.Path(__file__).resolve().parent.parent / "target" / "bench-retrieval
 query = np.fromfile(d / "query.f64", dtype="<f8").reshape(-1, 3)
 kb = np.fromfile(d / "kb.f64", dtype="<f8").reshape(500, -1, 3)
 cores = os.cpu_count()
+REPEATS = 3  # the fastest of three runs, as the Rust bench
 
-t = time.perf_counter()
-trees = [cKDTree(c) for c in kb]
-query_tree = cKDTree(query)
-index_s = time.perf_counter() - t
+
+def fastest(f):
+    best = None
+    for _ in range(REPEATS):
+        t = time.perf_counter()
+        out = f()
+        s = time.perf_counter() - t
+        best = s if best is None else min(best, s)
+    return out, best
+
+
+(trees, query_tree), index_s = fastest(lambda: ([cKDTree(c) for c in kb], cKDTree(query)))
 print(f"indexing 500 clouds: {index_s * 1e3:.1f} ms")
 
 
@@ -29,9 +38,7 @@ def chamfer(tree, cloud, workers):
 
 
 for workers in [1, cores]:
-    t = time.perf_counter()
-    distances = [chamfer(tree, c, workers) for tree, c in zip(trees, kb)]
-    full_s = time.perf_counter() - t
+    distances, full_s = fastest(lambda: [chamfer(tree, c, workers) for tree, c in zip(trees, kb)])
     best = int(np.argmin(distances))
     print(f"no alignment, all distances, {workers} worker(s): {full_s * 1e3:.1f} ms; best object {best}")
 
@@ -73,7 +80,5 @@ def aligned(tree, cloud):
     return best
 
 
-t = time.perf_counter()
-distances = [aligned(tree, c) for tree, c in zip(trees, kb)]
-aligned_s = time.perf_counter() - t
+distances, aligned_s = fastest(lambda: [aligned(tree, c) for tree, c in zip(trees, kb)])
 print(f"PCA+ICP alignment, all distances, 1 worker: {aligned_s * 1e3:.1f} ms; best object {int(np.argmin(distances))}")

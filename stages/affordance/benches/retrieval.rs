@@ -31,6 +31,19 @@ fn timed<T>(f: impl FnOnce() -> T) -> (T, f64) {
     (out, t.elapsed().as_secs_f64())
 }
 
+/// The fastest of `REPEATS` runs: the least disturbed by whatever else the machine does.
+fn fastest<T>(mut f: impl FnMut() -> T) -> (T, f64) {
+    let (mut out, mut best) = timed(&mut f);
+    for _ in 1..REPEATS {
+        let (o, s) = timed(&mut f);
+        (out, best) = (o, best.min(s));
+    }
+    (out, best)
+}
+
+/// Matches bench/retrieval_scipy.py.
+const REPEATS: usize = 3;
+
 fn best(query: &Indexed, kb: &[Indexed], alignment: Alignment, early_stop: bool) -> (usize, f64) {
     let mut best = (usize::MAX, f64::INFINITY);
     for (k, c) in kb.iter().enumerate() {
@@ -70,7 +83,7 @@ fn main() {
     )
     .unwrap();
 
-    let (kb, index_s) = timed(|| {
+    let (kb, index_s) = fastest(|| {
         clouds
             .iter()
             .map(|c| Indexed::new(c.clone()))
@@ -81,8 +94,8 @@ fn main() {
         "{OBJECTS} objects x {POINTS} points; indexing (KD-trees): {:.1} ms",
         index_s * 1e3
     );
-    let ((full, _), full_s) = timed(|| best(&query, &kb, Alignment::None, false));
-    let ((stop, _), stop_s) = timed(|| best(&query, &kb, Alignment::None, true));
+    let ((full, _), full_s) = fastest(|| best(&query, &kb, Alignment::None, false));
+    let ((stop, _), stop_s) = fastest(|| best(&query, &kb, Alignment::None, true));
     assert_eq!(full, stop, "the early stop must find the same best match");
     println!(
         "no alignment, all distances:          {:8.1} ms",
@@ -92,8 +105,8 @@ fn main() {
         "no alignment, exact best (early stop): {:8.1} ms",
         stop_s * 1e3
     );
-    let ((full_a, _), full_a_s) = timed(|| best(&query, &kb, Alignment::PcaIcp, false));
-    let ((stop_a, _), stop_a_s) = timed(|| best(&query, &kb, Alignment::PcaIcp, true));
+    let ((full_a, _), full_a_s) = fastest(|| best(&query, &kb, Alignment::PcaIcp, false));
+    let ((stop_a, _), stop_a_s) = fastest(|| best(&query, &kb, Alignment::PcaIcp, true));
     assert_eq!(full_a, stop_a);
     println!(
         "PCA+ICP alignment, all distances:     {:8.1} ms",
@@ -109,7 +122,7 @@ fn main() {
         classes[full_a % classes.len()]
     );
     for alignment in [Alignment::None, Alignment::PcaIcp] {
-        let (_, par_s) = timed(|| {
+        let (_, par_s) = fastest(|| {
             use rayon::prelude::*;
             kb.par_iter()
                 .map(|c| {

@@ -33,6 +33,9 @@ struct Node {
     end: u32,
     /// The right child's node index; the left child is the next node. 0 for a leaf.
     right: u32,
+    /// The axis the children were split on, and the middle of the gap between them.
+    axis: u32,
+    split: f64,
 }
 
 /// A cloud's points in tree order with the tree over them.
@@ -186,10 +189,10 @@ impl Index {
                 continue;
             }
             let (left, right) = (node_at + 1, node.right);
-            let (l, r) = (&self.nodes[left as usize], &self.nodes[right as usize]);
-            // The child nearer the block is searched first, so it goes on the stack last.
-            if box_distance(&min, &max, &l.min, &l.max) <= box_distance(&min, &max, &r.min, &r.max)
-            {
+            // The child on the block's side of the split is searched first, so it goes on
+            // the stack last.
+            let axis = node.axis as usize;
+            if min[axis] + max[axis] <= 2.0 * node.split {
                 stack[depth] = right;
                 stack[depth + 1] = left;
             } else {
@@ -218,6 +221,8 @@ fn build(items: &mut [(Vec3, u32)], start: usize, nodes: &mut Vec<Node>) -> usiz
         start: start as u32,
         end: (start + items.len()) as u32,
         right: 0,
+        axis: 0,
+        split: 0.0,
     });
     if items.len() > LEAF {
         let axis = (0..3)
@@ -231,7 +236,18 @@ fn build(items: &mut [(Vec3, u32)], start: usize, nodes: &mut Vec<Node>) -> usiz
         let (left, right) = items.split_at_mut(half);
         build(left, start, nodes);
         let right_at = build(right, start + half, nodes);
+        let split = 0.5
+            * (left
+                .iter()
+                .map(|(p, _)| p[axis])
+                .fold(f64::NEG_INFINITY, f64::max)
+                + right
+                    .iter()
+                    .map(|(p, _)| p[axis])
+                    .fold(f64::INFINITY, f64::min));
         nodes[at].right = right_at as u32;
+        nodes[at].axis = axis as u32;
+        nodes[at].split = split;
     }
     at
 }
