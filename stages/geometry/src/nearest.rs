@@ -46,16 +46,6 @@ pub struct Index {
     nodes: Vec<Node>,
 }
 
-/// Squared distance between two boxes; 0 when they overlap.
-fn box_distance(a_min: &Vec3, a_max: &Vec3, b_min: &Vec3, b_max: &Vec3) -> f64 {
-    let mut sum = 0.0;
-    for k in 0..3 {
-        let d = (b_min[k] - a_max[k]).max(a_min[k] - b_max[k]).max(0.0);
-        sum += d * d;
-    }
-    sum
-}
-
 impl Index {
     /// Builds the tree: each node splits its points at the median of its box's longest
     /// side, down to leaves of at most `LEAF` points. Panics on more than `u32::MAX` points.

@@ -12,6 +12,15 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::{Distribution, Tensor};
 use volgrasp_rgan::{TrainParams, compute_device, init_networks};
 
+/// The backend `compute_device` picks under this build's features.
+const BACKEND: &str = if cfg!(feature = "wgpu") {
+    "wgpu"
+} else if cfg!(feature = "tch") {
+    "tch (libtorch)"
+} else {
+    "flex"
+};
+
 fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
     let mut times: Vec<f64> = (0..runs)
         .map(|_| {
@@ -75,8 +84,8 @@ fn main() {
     infer(&one);
     let single_ms = median_ms(7, || infer(&one));
     let batched_ms = median_ms(5, || infer(&eight)) / 8.0;
-    println!("burn flex: train step (G + D, batch 8, 5 views) {train_ms:.0} ms");
+    println!("burn {BACKEND}: train step (G + D, batch 8, 5 views) {train_ms:.0} ms");
     println!(
-        "burn flex: inference per object {single_ms:.1} ms at batch 1, {batched_ms:.1} ms at batch 8"
+        "burn {BACKEND}: inference per object {single_ms:.1} ms at batch 1, {batched_ms:.1} ms at batch 8"
     );
 }
