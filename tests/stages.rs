@@ -259,6 +259,21 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
         "{carving:?}"
     );
 
+    // Views that also show their free space (the `free` grids of `partials`) train and
+    // reconstruct end to end, and only what follows the training reruns.
+    p.write(
+        "p.toml",
+        &RECONSTRUCTION.replace("max_views = 3\n", "max_views = 3\nfree_space = true\n"),
+    );
+    let free = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(free.code, 0, "{}", free.stderr);
+    assert_eq!(free.state("partials"), "cached");
+    assert_eq!(free.state("train"), "executed");
+    assert_eq!(free.state("rgan"), "executed");
+    let rows = p.run(&["show", "p.toml", "metrics", "--format", "json"]);
+    let rows: serde_json::Value = serde_json::from_str(&rows.stdout).unwrap();
+    assert_eq!(rows.as_array().unwrap().len(), 7 * 3 * 3);
+
     // A list where one table is expected is an error naming the slot.
     p.write(
         "p.toml",

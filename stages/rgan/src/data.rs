@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use arrow_array::{RecordBatch, StringArray, UInt32Array};
+use arrow_array::{BinaryArray, RecordBatch, StringArray, UInt32Array};
 use burn::tensor::{Device, Tensor, TensorData};
 use volgrasp_api::{StageError, column};
 use volgrasp_geometry::{GridSpec, VoxelGrid};
@@ -12,12 +12,14 @@ use volgrasp_voxels::{grid_specs, read_grid};
 
 use crate::model::Generator;
 
-/// One object: its views in scan order and its solid.
+/// One object: its views in scan order (each view's surface and the space it sees to be
+/// empty) and its solid.
 pub struct Example {
     pub object_id: String,
     pub category: String,
     pub spec: GridSpec,
     pub views: Vec<VoxelGrid>,
+    pub free: Vec<VoxelGrid>,
     pub truth: VoxelGrid,
 }
 
@@ -30,13 +32,18 @@ pub fn examples(
 ) -> Result<Vec<Example>, StageError> {
     let ids = column::<StringArray>(partials, "object_id")?;
     let view_index = column::<UInt32Array>(partials, "view")?;
-    let mut views: BTreeMap<&str, Vec<(u32, VoxelGrid)>> = BTreeMap::new();
+    let sizes = column::<UInt32Array>(partials, "size")?;
+    let free = column::<BinaryArray>(partials, "free")?;
+    let mut views: BTreeMap<&str, Vec<(u32, VoxelGrid, VoxelGrid)>> = BTreeMap::new();
     for row in 0..partials.num_rows() {
         if wanted.contains_key(ids.value(row)) {
-            views
-                .entry(ids.value(row))
-                .or_default()
-                .push((view_index.value(row), read_grid(partials, row)?));
+            let seen_empty = VoxelGrid::from_bytes(sizes.value(row) as usize, free.value(row))
+                .map_err(StageError::msg)?;
+            views.entry(ids.value(row)).or_default().push((
+                view_index.value(row),
+                read_grid(partials, row)?,
+                seen_empty,
+            ));
         }
     }
     let truth_ids = column::<StringArray>(truth, "object_id")?;
@@ -52,12 +59,12 @@ pub fn examples(
                     "object `{id}` is in the split but has no partial views: are `partials` and `split` fed by the same objects?"
                 ))
             })?;
-            object_views.sort_by_key(|(v, _)| *v);
+            object_views.sort_by_key(|(v, ..)| *v);
             let row = *truth_rows.get(id.as_str()).ok_or_else(|| {
                 StageError::msg(format!("object `{id}` has no solid grid in `targets`"))
             })?;
             let truth = read_grid(truth, row)?;
-            if object_views.iter().any(|(_, g)| g.size() != truth.size()) {
+            if object_views.iter().any(|(_, g, _)| g.size() != truth.size()) {
                 return Err(StageError::msg(format!(
                     "object `{id}`: its partial grids and its solid grid differ in size"
                 )));
@@ -66,7 +73,8 @@ pub fn examples(
                 object_id: id.clone(),
                 category: category.clone(),
                 spec: specs[id],
-                views: object_views.into_iter().map(|(_, g)| g).collect(),
+                views: object_views.iter().map(|(_, g, _)| g.clone()).collect(),
+                free: object_views.into_iter().map(|(.., f)| f).collect(),
                 truth,
             })
         })
@@ -101,13 +109,13 @@ impl Symmetry {
     }
 }
 
-/// Writes `grid`, transformed by `symmetry`, as 0/1 values in `out` (length m³), indexed
-/// [z][y][x].
-fn fill(grid: &VoxelGrid, symmetry: Symmetry, out: &mut [f32]) {
+/// Writes `value` at the voxels of `grid`, transformed by `symmetry`, in `out` (length
+/// m³), indexed [z][y][x].
+fn fill(grid: &VoxelGrid, symmetry: Symmetry, value: f32, out: &mut [f32]) {
     let m = grid.size();
     for voxel in grid.occupied() {
         let [x, y, z] = symmetry.apply(voxel, m);
-        out[x + m * (y + m * z)] = 1.0;
+        out[x + m * (y + m * z)] = value;
     }
 }
 
@@ -119,20 +127,20 @@ pub struct Sample<'a> {
     pub symmetry: Symmetry,
 }
 
-/// Views [b, views, m, m, m]: for each sample, its views in order.
-pub fn views_tensor(batch: &[Sample], device: &Device) -> Tensor<5> {
+/// Views [b, views, m, m, m]: for each sample, its views in order, +1 on each view's
+/// surface and, with `free_space`, −1 where it sees empty space (0 elsewhere).
+pub fn views_tensor(batch: &[Sample], free_space: bool, device: &Device) -> Tensor<5> {
     let m = batch[0].example.truth.size();
     let n = batch[0].views.len();
     let cube = m * m * m;
     let mut data = vec![0f32; batch.len() * n * cube];
     for (b, sample) in batch.iter().enumerate() {
         for (k, &view) in sample.views.iter().enumerate() {
-            let start = (b * n + k) * cube;
-            fill(
-                &sample.example.views[view],
-                sample.symmetry,
-                &mut data[start..start + cube],
-            );
+            let out = &mut data[(b * n + k) * cube..(b * n + k + 1) * cube];
+            if free_space {
+                fill(&sample.example.free[view], sample.symmetry, -1.0, out);
+            }
+            fill(&sample.example.views[view], sample.symmetry, 1.0, out);
         }
     }
     Tensor::from_data(TensorData::new(data, [batch.len(), n, m, m, m]), device)
@@ -147,6 +155,7 @@ pub fn truth_tensor(batch: &[Sample], device: &Device) -> Tensor<4> {
         fill(
             &sample.example.truth,
             sample.symmetry,
+            1.0,
             &mut data[b * cube..(b + 1) * cube],
         );
     }
@@ -161,6 +170,7 @@ pub fn predict(
     examples: &[&Example],
     views: usize,
     batch_size: usize,
+    free_space: bool,
     device: &Device,
 ) -> Result<Vec<Vec<f32>>, StageError> {
     let mut out = Vec::with_capacity(examples.len());
@@ -176,7 +186,7 @@ pub fn predict(
                 })
                 .collect();
             out.extend(probabilities(
-                generator.probabilities(views_tensor(&batch, device)),
+                generator.probabilities(views_tensor(&batch, free_space, device)),
             )?);
         }
     }

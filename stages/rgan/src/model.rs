@@ -58,6 +58,10 @@ pub struct NetworkConfig {
     /// LSTM hidden size (a multiple of 8: it is reshaped to hidden/8 channels at 2³).
     pub hidden: usize,
     pub aggregation: Aggregation,
+    /// Whether each view also shows the space it sees to be empty: view voxels are +1 on
+    /// the observed surface, −1 where seen empty and 0 where unseen. `false` gives the
+    /// paper's surface-only views (1 and 0).
+    pub free_space: bool,
 }
 
 impl NetworkConfig {
@@ -418,6 +422,7 @@ mod tests {
             latent: 16,
             hidden: 16,
             aggregation,
+            free_space: true,
         }
     }
 

@@ -105,7 +105,14 @@ impl Stage for Reconstruct {
             for &k in &p.views {
                 // Objects scanned with fewer than k views are left out at k.
                 let able: Vec<&Example> = chunk.iter().filter(|e| e.views.len() >= k).collect();
-                let predicted = predict(&generator, &able, k, p.batch_size, &device)?;
+                let predicted = predict(
+                    &generator,
+                    &able,
+                    k,
+                    p.batch_size,
+                    config.free_space,
+                    &device,
+                )?;
                 for (e, probs) in able.iter().zip(predicted) {
                     rows.push(Reconstruction {
                         object_id: e.object_id.clone(),

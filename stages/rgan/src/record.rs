@@ -132,6 +132,7 @@ mod tests {
             latent: 32,
             hidden: 64,
             aggregation: Aggregation::Lstm,
+            free_space: true,
         };
         let bytes = move || {
             let (g, d) = init_networks(&config, 5, &Device::flex().autodiff());

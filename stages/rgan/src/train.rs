@@ -36,6 +36,12 @@ pub struct TrainParams {
     /// `lstm` (the R-GAN), `mean` (mean pooling over views, an ablation) or `gru3d`
     /// (the 3D-R2N2-style convolutional GRU baseline).
     pub aggregation: Aggregation,
+    /// Show the network the space each view sees to be empty beside its surface (the
+    /// `free` grids of `partials`), so that more views can remove volume as well as add
+    /// it. Off by default: the paper's views are surface only. On the quickstart it
+    /// raised the unseen category's IoU at 5 views from 28 % to 42 % but lowered the test
+    /// objects' from 53 % to 44 % (README).
+    pub free_space: bool,
     pub epochs: usize,
     pub batch_size: usize,
     /// Each batch sees a random number of views from 1 to this, in random order, so one
@@ -69,6 +75,7 @@ impl Default for TrainParams {
             latent: 512,
             hidden: 512,
             aggregation: Aggregation::Lstm,
+            free_space: false,
             epochs: 40,
             batch_size: 8,
             max_views: 5,
@@ -91,6 +98,7 @@ impl TrainParams {
             latent: self.latent,
             hidden: self.hidden,
             aggregation: self.aggregation,
+            free_space: self.free_space,
         }
     }
 }
@@ -323,7 +331,7 @@ pub fn train(
                     }
                 })
                 .collect();
-            let x = views_tensor(&batch, &device);
+            let x = views_tensor(&batch, p.free_space, &device);
             let y = truth_tensor(&batch, &device);
 
             let logits = generator.logits(x);
@@ -357,7 +365,13 @@ pub fn train(
             reconstruction_loss: reconstruction_sum / n,
             adversarial_loss: adversarial_sum / n,
             discriminator_loss: discriminator_sum / n,
-            validation_iou: mean_iou(&generator.valid(), validation, p.max_views, p.batch_size)?,
+            validation_iou: mean_iou(
+                &generator.valid(),
+                validation,
+                p.max_views,
+                p.batch_size,
+                p.free_space,
+            )?,
         };
         ctx.note(&format!(
             "epoch {epoch}/{}: reconstruction {:.4}, adversarial {:+.4}, discriminator {:+.4}, validation IoU {:.1} %",
@@ -395,12 +409,20 @@ pub fn mean_iou(
     examples: &[Example],
     views: usize,
     batch_size: usize,
+    free_space: bool,
 ) -> Result<f64, StageError> {
     if examples.is_empty() {
         return Ok(f64::NAN);
     }
     let all: Vec<&Example> = examples.iter().collect();
-    let predicted = predict(generator, &all, views, batch_size, &compute_device())?;
+    let predicted = predict(
+        generator,
+        &all,
+        views,
+        batch_size,
+        free_space,
+        &compute_device(),
+    )?;
     let total: f64 = examples
         .iter()
         .zip(&predicted)
@@ -532,9 +554,17 @@ mod tests {
                 let mut truth = VoxelGrid::new(m);
                 let mut front = VoxelGrid::new(m);
                 let mut side = VoxelGrid::new(m);
+                // Seen empty: what lies in front of each view's face.
+                let (mut front_free, mut side_free) = (VoxelGrid::new(m), VoxelGrid::new(m));
                 for z in 0..m {
                     for y in 0..m {
                         for x in 0..m {
+                            if x < lo[0] {
+                                front_free.set(x, y, z);
+                            }
+                            if y < lo[1] {
+                                side_free.set(x, y, z);
+                            }
                             if inside(x, y, z) {
                                 truth.set(x, y, z);
                                 if x == lo[0] {
@@ -552,6 +582,7 @@ mod tests {
                     category: "boxes".into(),
                     spec: GridSpec::centred(m, 0.32),
                     views: vec![front, side],
+                    free: vec![front_free, side_free],
                     truth,
                 }
             })
@@ -590,7 +621,7 @@ mod tests {
         let first = t.log.first().unwrap().reconstruction_loss;
         let last = t.log.last().unwrap().reconstruction_loss;
         assert!(last < 0.25 * first, "loss {first} → {last}");
-        let iou = mean_iou(&t.generator, &objects, 2, 4).unwrap();
+        let iou = mean_iou(&t.generator, &objects, 2, 4, true).unwrap();
         assert!(iou > 0.9, "IoU on the training objects {iou}; {:?}", t.log);
     }
 

@@ -18,6 +18,9 @@ use volgrasp_api::{
 };
 use volgrasp_geometry::{GridSpec, VoxelGrid, voxelize};
 
+mod depth;
+pub use depth::{DepthView, free_voxels};
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum GridBox {
@@ -224,8 +227,9 @@ pub struct Partials;
 impl Stage for Partials {
     type Params = PartialsParams;
     const KIND: &'static str = "partials";
-    const VERSION: u32 = 2;
-    const DOC: &'static str = "Each view's back-projected points as an occupancy grid (a voxel is occupied when a point falls in it) on the same box as the object's solid grid: the network's input X_i.";
+    // 3: the `free` column.
+    const VERSION: u32 = 3;
+    const DOC: &'static str = "Each view's back-projected points as an occupancy grid (a voxel is occupied when a point falls in it) on the same box as the object's solid grid: the network's input X_i; beside it the voxels the view sees to be empty (more than a voxel in front of the observed surface, or background).";
     const INPUTS: &'static [Slot] = &[
         Slot::new("scans", "the `views` table of a `scans` stage"),
         Slot::new(
@@ -235,7 +239,7 @@ impl Stage for Partials {
     ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "grids",
-        "object_id, category, view, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied",
+        "object_id, category, view, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied, free (bit-packed: voxels seen empty)",
     )];
 
     fn run(
@@ -249,7 +253,7 @@ impl Stage for Partials {
         let ids = column::<StringArray>(scans, "object_id")?;
         let points = column::<ListArray>(scans, "points")?;
         let progress = ctx.progress("views", scans.num_rows() as u64);
-        let grids: Vec<(GridSpec, VoxelGrid)> = (0..scans.num_rows())
+        let grids: Vec<(GridSpec, (VoxelGrid, VoxelGrid))> = (0..scans.num_rows())
             .into_par_iter()
             .map(|row| {
                 ctx.check_cancelled()?;
@@ -258,11 +262,14 @@ impl Stage for Partials {
                 })?;
                 let xyz = list_values::<Float32Type>(points, row)?;
                 let grid = voxelize::points(xyz.chunks_exact(3).map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]), spec);
+                let free = free_voxels(spec, &DepthView::from_scan(scans, row)?, spec.voxel);
                 progress.advance(1);
-                Ok((*spec, grid))
+                Ok((*spec, (grid, free)))
             })
             .collect::<Result<_, StageError>>()?;
-        let (specs, grids): (Vec<GridSpec>, Vec<VoxelGrid>) = grids.into_iter().unzip();
+        let (specs, grids): (Vec<GridSpec>, Vec<(VoxelGrid, VoxelGrid)>) =
+            grids.into_iter().unzip();
+        let (grids, free): (Vec<VoxelGrid>, Vec<VoxelGrid>) = grids.into_iter().unzip();
         let mean =
             grids.iter().map(|g| g.count()).sum::<usize>() as f64 / grids.len().max(1) as f64;
         let table = TableBuilder::new()
@@ -280,6 +287,10 @@ impl Stage for Partials {
             .column(
                 "occupied",
                 UInt32Array::from_iter_values(grids.iter().map(|g| g.count() as u32)),
+            )
+            .column(
+                "free",
+                BinaryArray::from_iter_values(free.iter().map(|g| g.to_bytes())),
             )
             .build()?;
         Ok(Outputs::new().with("grids", table).summary(format!(
