@@ -45,6 +45,21 @@ impl GridSpec {
             self.origin[2] + (z as f64 + 0.5) * self.voxel,
         ]
     }
+
+    /// The grid of the voxels whose centres satisfy `keep`.
+    pub fn grid_where(&self, mut keep: impl FnMut(Vec3) -> bool) -> VoxelGrid {
+        let mut grid = VoxelGrid::new(self.size);
+        for z in 0..self.size {
+            for y in 0..self.size {
+                for x in 0..self.size {
+                    if keep(self.centre(x, y, z)) {
+                        grid.set(x, y, z);
+                    }
+                }
+            }
+        }
+        grid
+    }
 }
 
 /// An m³ occupancy grid. Voxel (x, y, z) is bit `x + m·(y + m·z)`; bytes hold bits

@@ -226,17 +226,5 @@ impl Stage for SpaceCarving {
 }
 
 fn carve(spec: &GridSpec, views: &[&DepthView], tolerance: f64) -> VoxelGrid {
-    let mut grid = VoxelGrid::new(spec.size);
-    for z in 0..spec.size {
-        for y in 0..spec.size {
-            for x in 0..spec.size {
-                let c = spec.centre(x, y, z);
-                let p = Point3::new(c[0], c[1], c[2]);
-                if !views.iter().any(|v| v.free(p, tolerance)) {
-                    grid.set(x, y, z);
-                }
-            }
-        }
-    }
-    grid
+    spec.grid_where(|c| !views.iter().any(|v| v.free(Point3::from(c), tolerance)))
 }

@@ -3,12 +3,12 @@
 
 use std::collections::BTreeMap;
 
-use arrow_array::{BinaryArray, RecordBatch, StringArray, UInt32Array};
+use arrow_array::{RecordBatch, StringArray, UInt32Array};
 use burn::tensor::{Device, Tensor, TensorData};
 use volgrasp_api::{StageError, column};
 use volgrasp_geometry::{GridSpec, VoxelGrid};
 use volgrasp_reconstruction::view_subset;
-use volgrasp_voxels::{grid_specs, read_grid};
+use volgrasp_voxels::{grid_specs, read_grid, read_grid_column};
 
 use crate::model::Generator;
 
@@ -32,17 +32,13 @@ pub fn examples(
 ) -> Result<Vec<Example>, StageError> {
     let ids = column::<StringArray>(partials, "object_id")?;
     let view_index = column::<UInt32Array>(partials, "view")?;
-    let sizes = column::<UInt32Array>(partials, "size")?;
-    let free = column::<BinaryArray>(partials, "free")?;
     let mut views: BTreeMap<&str, Vec<(u32, VoxelGrid, VoxelGrid)>> = BTreeMap::new();
     for row in 0..partials.num_rows() {
         if wanted.contains_key(ids.value(row)) {
-            let seen_empty = VoxelGrid::from_bytes(sizes.value(row) as usize, free.value(row))
-                .map_err(StageError::msg)?;
             views.entry(ids.value(row)).or_default().push((
                 view_index.value(row),
                 read_grid(partials, row)?,
-                seen_empty,
+                read_grid_column(partials, "free", row)?,
             ));
         }
     }
@@ -69,12 +65,13 @@ pub fn examples(
                     "object `{id}`: its partial grids and its solid grid differ in size"
                 )));
             }
+            let (views, free) = object_views.into_iter().map(|(_, g, f)| (g, f)).unzip();
             Ok(Example {
                 object_id: id.clone(),
                 category: category.clone(),
                 spec: specs[id],
-                views: object_views.iter().map(|(_, g, _)| g.clone()).collect(),
-                free: object_views.into_iter().map(|(.., f)| f).collect(),
+                views,
+                free,
                 truth,
             })
         })

@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError};
+use volgrasp_reconstruction::baselines::ViewsParams;
 use volgrasp_reconstruction::{
     Reconstruction, check_views_and_subset, selected, table, threshold_grid,
 };
@@ -29,9 +30,10 @@ pub struct ReconstructParams {
 
 impl Default for ReconstructParams {
     fn default() -> Self {
+        let shared = ViewsParams::default();
         ReconstructParams {
-            views: vec![1, 2, 3, 5, 8],
-            subset: vec!["test".into(), "unseen".into()],
+            views: shared.views,
+            subset: shared.subset,
             method: "rgan".into(),
             threshold: 0.5,
             batch_size: 8,

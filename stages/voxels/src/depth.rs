@@ -103,16 +103,5 @@ impl DepthView {
 /// The voxels of `spec` whose centres `view` sees to be empty (by more than `tolerance`
 /// metres in front of the observed surface, or background).
 pub fn free_voxels(spec: &GridSpec, view: &DepthView, tolerance: f64) -> VoxelGrid {
-    let mut grid = VoxelGrid::new(spec.size);
-    for z in 0..spec.size {
-        for y in 0..spec.size {
-            for x in 0..spec.size {
-                let c = spec.centre(x, y, z);
-                if view.free(Point3::new(c[0], c[1], c[2]), tolerance) {
-                    grid.set(x, y, z);
-                }
-            }
-        }
-    }
-    grid
+    spec.grid_where(|c| view.free(Point3::from(c), tolerance))
 }

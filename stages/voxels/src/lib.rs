@@ -213,8 +213,18 @@ pub fn grid_specs(
 
 /// Row `row`'s grid from a table with `size` and `grid` columns.
 pub fn read_grid(table: &RecordBatch, row: usize) -> Result<VoxelGrid, StageError> {
+    read_grid_column(table, "grid", row)
+}
+
+/// Row `row`'s grid from the bit-packed column `name` of a table with a `size` column
+/// (`partials` also has `free`).
+pub fn read_grid_column(
+    table: &RecordBatch,
+    name: &str,
+    row: usize,
+) -> Result<VoxelGrid, StageError> {
     let size = column::<UInt32Array>(table, "size")?.value(row) as usize;
-    VoxelGrid::from_bytes(size, column::<BinaryArray>(table, "grid")?.value(row))
+    VoxelGrid::from_bytes(size, column::<BinaryArray>(table, name)?.value(row))
         .map_err(StageError::msg)
 }
 
