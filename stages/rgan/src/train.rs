@@ -10,8 +10,8 @@ use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::Tensor;
 use burn::tensor::activation::sigmoid;
-use rand::RngExt;
 use rand::seq::SliceRandom;
+use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder};
 use volgrasp_reconstruction::metrics::scores;
@@ -47,6 +47,9 @@ pub struct TrainParams {
     /// Each batch sees a random number of views from 1 to this, in random order, so one
     /// model serves every view count. 1 trains a single-view model.
     pub max_views: usize,
+    /// Draw a batch's k views spread over the scan, one from each k-th of it (then shuffled),
+    /// as the evaluation's evenly spread views are; false draws any k of them.
+    pub spread_views: bool,
     /// Adam's step size for the generator, at the first epoch; both step sizes then follow a
     /// cosine down to 5 % of it at the last, which settles the final weights.
     pub learning_rate: f64,
@@ -79,6 +82,7 @@ impl Default for TrainParams {
             epochs: 40,
             batch_size: 8,
             max_views: 5,
+            spread_views: true,
             learning_rate: 1e-3,
             discriminator_learning_rate: 1e-4,
             adversarial_weight: 0.05,
@@ -128,7 +132,7 @@ pub struct RganTrain;
 impl Stage for RganTrain {
     type Params = TrainParams;
     const KIND: &'static str = "rgan.train";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Trains the R-GAN (or, by `aggregation`, its mean-pooling ablation or the 3D-R2N2 baseline) on the training objects' partial views: weighted BCE plus the adversarial term of eq. (4), Adam, 1..max_views views per batch; checkpoints after each epoch so an interrupted training resumes.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
@@ -317,8 +321,8 @@ pub fn train(
             let batch: Vec<Sample> = chunk
                 .iter()
                 .map(|&i| {
-                    let mut all: Vec<usize> = (0..train_set[i].views.len()).collect();
-                    let (picked, _) = all.partial_shuffle(&mut rng, views);
+                    let picked =
+                        pick_views(train_set[i].views.len(), views, p.spread_views, &mut rng);
                     let symmetry = if p.augment {
                         Symmetry::nth(rng.random_range(0..Symmetry::ALL))
                     } else {
@@ -326,7 +330,7 @@ pub fn train(
                     };
                     Sample {
                         example: &train_set[i],
-                        views: picked.to_vec(),
+                        views: picked,
                         symmetry,
                     }
                 })
@@ -356,7 +360,9 @@ pub fn train(
                 reconstruction
             };
             let grads = GradientsParams::from_grads(loss.backward(), &generator);
-            generator = optimizers.generator.step(p.learning_rate, generator, grads);
+            generator = optimizers
+                .generator
+                .step(p.learning_rate * decay, generator, grads);
             progress.advance(1);
         }
         let n = steps_per_epoch as f64;
@@ -395,6 +401,21 @@ pub fn train(
         discriminator: adversarial.then(|| discriminator.valid()),
         log,
     })
+}
+
+/// `k` of a scan's `n` views in random order: one from each k-th of the scan when `spread`,
+/// else any k.
+fn pick_views(n: usize, k: usize, spread: bool, rng: &mut impl Rng) -> Vec<usize> {
+    if spread {
+        let mut picked: Vec<usize> = (0..k)
+            .map(|i| rng.random_range(i * n / k..(i + 1) * n / k))
+            .collect();
+        picked.shuffle(rng);
+        picked
+    } else {
+        let mut all: Vec<usize> = (0..n).collect();
+        all.partial_shuffle(rng, k).0.to_vec()
+    }
 }
 
 /// The step-size factor of epoch `done + 1` of `epochs`: 1 at the first, 0.05 at the last.
@@ -607,6 +628,24 @@ mod tests {
         let table = model_table(&t.config, &t.generator, t.discriminator.as_ref()).unwrap();
         let records = volgrasp_api::column::<arrow_array::BinaryArray>(&table, "record").unwrap();
         records.iter().flatten().flatten().copied().collect()
+    }
+
+    #[test]
+    fn spread_views_take_one_from_each_part_of_the_scan() {
+        let mut rng = Context::quiet(1).rng(&[b"pick"]);
+        for k in 1..=5 {
+            for _ in 0..20 {
+                let mut spread = pick_views(8, k, true, &mut rng);
+                spread.sort();
+                for (i, v) in spread.iter().enumerate() {
+                    assert!((i * 8 / k..(i + 1) * 8 / k).contains(v), "{spread:?} of 8");
+                }
+                let mut any = pick_views(8, k, false, &mut rng);
+                any.sort();
+                any.dedup();
+                assert!(any.len() == k && any.iter().all(|&v| v < 8), "{any:?}");
+            }
+        }
     }
 
     #[test]
