@@ -219,6 +219,51 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
         methods.into_iter().collect::<Vec<_>>(),
         vec!["partial_input", "rgan", "space_carving"]
     );
+    // Every row names its split, and `by_category` pools each split's categories as `all`.
+    for r in rows {
+        let unseen = r["category"] == "fasteners";
+        assert_eq!(r["split"], if unseen { "unseen" } else { "test" }, "{r}");
+    }
+    let means = p.run(&[
+        "show",
+        "p.toml",
+        "metrics",
+        "--output",
+        "by_category",
+        "--format",
+        "json",
+    ]);
+    let means: serde_json::Value = serde_json::from_str(&means.stdout).unwrap();
+    let pooled = means
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| {
+            m["method"] == "rgan"
+                && m["split"] == "test"
+                && m["category"] == "all"
+                && m["views"] == 2
+        })
+        .expect("a pooled row for the R-GAN's test objects at 2 views");
+    let test_ious: Vec<f64> = rows
+        .iter()
+        .filter(|r| r["method"] == "rgan" && r["split"] == "test" && r["views"] == 2)
+        .map(|r| r["iou"].as_f64().unwrap())
+        .collect();
+    assert_eq!(pooled["objects"], test_ious.len());
+    let mean = test_ious.iter().sum::<f64>() / test_ious.len() as f64;
+    assert!(
+        (pooled["iou"].as_f64().unwrap() - mean).abs() < 1e-12,
+        "{pooled}"
+    );
+    // The report ends with the table in the shape of the paper's Table I, at the largest
+    // view count reconstructed since none has the default 5.
+    assert!(
+        run.stdout.contains("IoU % at 4 views") && run.stdout.contains("mean (test)"),
+        "{}",
+        run.stdout
+    );
+
     // Only the learned method has probabilities, hence a best threshold of the four.
     for r in rows {
         let best = r["best_threshold"].as_f64();

@@ -40,7 +40,7 @@ fn validate_views(p: &ViewsParams) -> Result<(), ParamError> {
 const SPLIT: Slot = Slot::new("split", "the `split` table of a `split` stage");
 const OUT: &[Slot] = &[Slot::new(
     "reconstructions",
-    "object_id, category, method, views, grid box, grid (bit-packed), occupied",
+    "object_id, category, split, method, views, grid box, grid (bit-packed), occupied",
 )];
 
 pub struct PartialInput;
@@ -48,7 +48,7 @@ pub struct PartialInput;
 impl Stage for PartialInput {
     type Params = ViewsParams;
     const KIND: &'static str = "partial_input";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "The floor: the union of an object's partial input grids for 1..n views, as a reconstruction (method `partial_input`).";
     const INPUTS: &'static [Slot] = &[
         Slot::new("partials", "the `grids` table of a `partials` stage"),
@@ -86,7 +86,8 @@ impl Stage for PartialInput {
                 }
                 out.push(Reconstruction {
                     object_id: id.into(),
-                    category: wanted[id].clone(),
+                    category: wanted[id].category.clone(),
+                    split: wanted[id].split.clone(),
                     method: "partial_input".into(),
                     views: k,
                     spec: specs[id],
@@ -129,7 +130,7 @@ pub struct SpaceCarving;
 impl Stage for SpaceCarving {
     type Params = SpaceCarvingParams;
     const KIND: &'static str = "space_carving";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "The classical baseline, no learning: the visual hull of 1..n depth scans. A voxel is removed when some view sees its centre in front of the observed surface (by more than `tolerance_voxels`) or sees background there; what no view sees stays solid (method `space_carving`).";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
@@ -205,7 +206,8 @@ impl Stage for SpaceCarving {
                             .collect();
                         Reconstruction {
                             object_id: id.to_string(),
-                            category: wanted[*id].clone(),
+                            category: wanted[*id].category.clone(),
+                            split: wanted[*id].split.clone(),
                             method: "space_carving".into(),
                             views: k,
                             spec: *spec,

@@ -32,6 +32,8 @@ pub fn view_subset(n: usize, k: usize) -> Vec<usize> {
 pub struct Reconstruction {
     pub object_id: String,
     pub category: String,
+    /// `test` or `unseen`: the split the object was held out in.
+    pub split: String,
     pub method: String,
     pub views: usize,
     pub spec: GridSpec,
@@ -65,6 +67,10 @@ pub fn table(rows: &[Reconstruction]) -> Result<RecordBatch, StageError> {
         .column(
             "category",
             StringArray::from_iter_values(rows.iter().map(|r| &r.category)),
+        )
+        .column(
+            "split",
+            StringArray::from_iter_values(rows.iter().map(|r| &r.split)),
         )
         .column(
             "method",
@@ -118,19 +124,32 @@ pub fn check_views_and_subset(views: &[usize], subset: &[String]) -> Result<(), 
     check_splits("subset", subset)
 }
 
+/// An object of the `split` input: its category and split.
+#[derive(Debug, Clone)]
+pub struct Member {
+    pub category: String,
+    pub split: String,
+}
+
 /// The objects to reconstruct: those whose split (the `split` input) is in `subsets`,
-/// by object id → category.
+/// by object id.
 pub fn selected(
     inputs: &Inputs,
     subsets: &[String],
-) -> Result<BTreeMap<String, String>, StageError> {
+) -> Result<BTreeMap<String, Member>, StageError> {
     let split = inputs.get("split")?;
     let ids = column::<StringArray>(split, "object_id")?;
     let categories = column::<StringArray>(split, "category")?;
     let which = column::<StringArray>(split, "split")?;
     Ok((0..split.num_rows())
         .filter(|&r| subsets.iter().any(|s| s == which.value(r)))
-        .map(|r| (ids.value(r).to_string(), categories.value(r).to_string()))
+        .map(|r| {
+            let member = Member {
+                category: categories.value(r).to_string(),
+                split: which.value(r).to_string(),
+            };
+            (ids.value(r).to_string(), member)
+        })
         .collect())
 }
 

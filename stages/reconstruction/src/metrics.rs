@@ -52,6 +52,9 @@ pub struct MetricsParams {
     /// method and view count, the one with the highest mean IoU over the objects, as
     /// other papers report it.
     pub best_of: Vec<f32>,
+    /// The view count of the summary's table in the shape of the paper's Table I (mean IoU
+    /// per category and method); the largest reconstructed count when none has it.
+    pub table_views: u32,
 }
 
 impl Default for MetricsParams {
@@ -59,6 +62,7 @@ impl Default for MetricsParams {
         MetricsParams {
             threshold: 0.5,
             best_of: vec![0.2, 0.3, 0.4, 0.5],
+            table_views: 5,
         }
     }
 }
@@ -69,6 +73,7 @@ struct Row {
     method: String,
     object_id: String,
     category: String,
+    split: String,
     views: u32,
     scores: Scores,
     volume: f64,
@@ -82,7 +87,7 @@ struct Row {
 impl Stage for Metrics {
     type Params = MetricsParams;
     const KIND: &'static str = "metrics";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const DOC: &'static str = "IoU, hit rate and accuracy (the paper's definitions) and the volume in cm3 with its relative error, per method, object and view count, against the solid ground truth; and their means per method, category and view count. Methods with probabilities are thresholded at `threshold`, and also scored at their best threshold (labelled separately).";
     const INPUTS: &'static [Slot] = &[
         Slot::many(
@@ -94,11 +99,11 @@ impl Stage for Metrics {
     const OUTPUTS: &'static [Slot] = &[
         Slot::new(
             "per_object",
-            "method, object_id, category, views, iou, hit_rate, accuracy, volume_cm3, true_volume_cm3, volume_error, best_threshold, iou_best_threshold (NaN without probabilities)",
+            "method, object_id, category, split, views, iou, hit_rate, accuracy, volume_cm3, true_volume_cm3, volume_error, best_threshold, iou_best_threshold (NaN without probabilities)",
         ),
         Slot::new(
             "by_category",
-            "method, category (`all` pools them), views, objects, and the means of iou, hit_rate, accuracy, volume_error, iou_best_threshold",
+            "method, split, category (`all` pools a split's), views, objects, and the means of iou, hit_rate, accuracy, volume_error, iou_best_threshold",
         ),
     ];
 
@@ -136,6 +141,7 @@ impl Stage for Metrics {
             ctx.check_cancelled()?;
             let ids = column::<StringArray>(table, "object_id")?;
             let categories = column::<StringArray>(table, "category")?;
+            let splits = column::<StringArray>(table, "split")?;
             let methods = column::<StringArray>(table, "method")?;
             let views = column::<UInt32Array>(table, "views")?;
             let probabilities = match table.column_by_name("probabilities") {
@@ -182,6 +188,7 @@ impl Stage for Metrics {
                     method: methods.value(r).into(),
                     object_id: id.into(),
                     category: categories.value(r).into(),
+                    split: splits.value(r).into(),
                     views: views.value(r),
                     scores: scores(&predicted, &true_grid),
                     volume: predicted.count() as f64 * voxel_cm3,
@@ -212,6 +219,10 @@ impl Stage for Metrics {
             .column(
                 "category",
                 StringArray::from_iter_values(rows.iter().map(|r| &r.category)),
+            )
+            .column(
+                "split",
+                StringArray::from_iter_values(rows.iter().map(|r| &r.split)),
             )
             .column(
                 "views",
@@ -251,26 +262,18 @@ impl Stage for Metrics {
             )
             .build()?;
 
-        // Means per (method, category, views), and pooled over categories as `all`.
-        let mut groups: BTreeMap<(String, String, u32), Vec<&Row>> = BTreeMap::new();
+        // Means per (method, split, category, views), and pooled over a split's categories
+        // as `all`.
+        let mut groups: BTreeMap<GroupKey, Vec<&Row>> = BTreeMap::new();
         for r in &rows {
-            groups
-                .entry((r.method.clone(), r.category.clone(), r.views))
-                .or_default()
-                .push(r);
-            groups
-                .entry((r.method.clone(), "all".into(), r.views))
-                .or_default()
-                .push(r);
-        }
-        let mean = |g: &[&Row], f: &dyn Fn(&Row) -> f64| {
-            let values: Vec<f64> = g.iter().map(|r| f(r)).filter(|v| v.is_finite()).collect();
-            if values.is_empty() {
-                return f64::NAN;
+            for category in [r.category.as_str(), "all"] {
+                groups
+                    .entry((r.method.clone(), r.split.clone(), category.into(), r.views))
+                    .or_default()
+                    .push(r);
             }
-            values.iter().sum::<f64>() / values.len() as f64
-        };
-        let keys: Vec<&(String, String, u32)> = groups.keys().collect();
+        }
+        let keys: Vec<&GroupKey> = groups.keys().collect();
         let column_of = |f: &dyn Fn(&Row) -> f64| {
             Float64Array::from_iter_values(groups.values().map(|g| mean(g, f)))
         };
@@ -280,12 +283,16 @@ impl Stage for Metrics {
                 StringArray::from_iter_values(keys.iter().map(|k| &k.0)),
             )
             .column(
-                "category",
+                "split",
                 StringArray::from_iter_values(keys.iter().map(|k| &k.1)),
             )
             .column(
+                "category",
+                StringArray::from_iter_values(keys.iter().map(|k| &k.2)),
+            )
+            .column(
                 "views",
-                UInt32Array::from_iter_values(keys.iter().map(|k| k.2)),
+                UInt32Array::from_iter_values(keys.iter().map(|k| k.3)),
             )
             .column(
                 "objects",
@@ -298,29 +305,134 @@ impl Stage for Metrics {
             .column("iou_best_threshold", column_of(&|r| r.best_iou))
             .build()?;
 
-        // One line per method: pooled IoU / hit rate / accuracy by view count.
         let mut outputs = Outputs::new()
             .with("per_object", per_object)
             .with("by_category", by_category);
-        let mut by_method: BTreeMap<&str, Vec<String>> = BTreeMap::new();
-        for ((method, category, views), g) in &groups {
-            if category == "all" {
-                by_method.entry(method).or_default().push(format!(
-                    "{views}v {:.1}/{:.1}/{:.1}",
-                    100.0 * mean(g, &|r| r.scores.iou),
-                    100.0 * mean(g, &|r| r.scores.hit_rate),
-                    100.0 * mean(g, &|r| r.scores.accuracy)
-                ));
-            }
-        }
-        for (method, cells) in by_method {
-            outputs = outputs.summary(format!(
-                "{method:14} IoU/HR/acc % by views: {}",
-                cells.join(", ")
-            ));
+        for line in summary(&rows, &groups, p.table_views) {
+            outputs = outputs.summary(line);
         }
         Ok(outputs)
     }
+}
+
+/// (method, split, category or `all`, views)
+type GroupKey = (String, String, String, u32);
+
+/// The mean of `f` over the rows where it is finite.
+fn mean(rows: &[&Row], f: &dyn Fn(&Row) -> f64) -> f64 {
+    let values: Vec<f64> = rows
+        .iter()
+        .map(|r| f(r))
+        .filter(|v| v.is_finite())
+        .collect();
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.iter().sum::<f64>() / values.len() as f64
+}
+
+/// The run's report: per method and split, IoU / hit rate / accuracy by view count; then
+/// mean IoU per category and method at `table_views` views, as the paper's Table I.
+fn summary(rows: &[Row], groups: &BTreeMap<GroupKey, Vec<&Row>>, table_views: u32) -> Vec<String> {
+    // Methods and splits in the order they come (the pipeline's), test before unseen.
+    let mut methods: Vec<&str> = Vec::new();
+    let mut splits: Vec<&str> = Vec::new();
+    for r in rows {
+        if !methods.contains(&r.method.as_str()) {
+            methods.push(&r.method);
+        }
+        if !splits.contains(&r.split.as_str()) {
+            splits.push(&r.split);
+        }
+    }
+    splits.sort_by_key(|s| (*s != "test", *s != "unseen", s.to_string()));
+    let width = methods.iter().map(|m| m.len()).max().unwrap_or(0) + 9;
+    let mut lines = Vec::new();
+    for &split in &splits {
+        for &method in &methods {
+            let cells: Vec<String> = groups
+                .iter()
+                .filter(|((m, s, c, _), _)| m == method && s == split && c == "all")
+                .map(|((.., views), g)| {
+                    format!(
+                        "{views}v {:.1}/{:.1}/{:.1}",
+                        100.0 * mean(g, &|r| r.scores.iou),
+                        100.0 * mean(g, &|r| r.scores.hit_rate),
+                        100.0 * mean(g, &|r| r.scores.accuracy)
+                    )
+                })
+                .collect();
+            if !cells.is_empty() {
+                let name = format!("{method} ({split})");
+                lines.push(format!(
+                    "{name:width$} IoU/HR/acc % by views: {}",
+                    cells.join(", ")
+                ));
+            }
+        }
+    }
+
+    let views = if rows.iter().any(|r| r.views == table_views) {
+        table_views
+    } else {
+        match rows.iter().map(|r| r.views).max() {
+            Some(v) => v,
+            None => return lines,
+        }
+    };
+    let mut table = vec![vec![format!("IoU % at {views} views")]];
+    table[0].extend(methods.iter().map(|m| m.to_string()));
+    let iou_of = |split: &str, category: &str, method: &str| {
+        let key = (method.into(), split.into(), category.into(), views);
+        groups.get(&key).map_or("—".to_string(), |g| {
+            format!("{:.1}", 100.0 * mean(g, &|r| r.scores.iou))
+        })
+    };
+    for &split in &splits {
+        let mut categories: Vec<&str> = rows
+            .iter()
+            .filter(|r| r.split == split)
+            .map(|r| r.category.as_str())
+            .collect();
+        categories.sort();
+        categories.dedup();
+        let mut add = |label: String, category: &str| {
+            let mut line = vec![label];
+            line.extend(methods.iter().map(|m| iou_of(split, category, m)));
+            table.push(line);
+        };
+        for &category in &categories {
+            add(format!("{category} ({split})"), category);
+        }
+        if categories.len() > 1 {
+            add(format!("mean ({split})"), "all");
+        }
+    }
+    let widths: Vec<usize> = (0..table[0].len())
+        .map(|c| {
+            table
+                .iter()
+                .map(|l| l[c].chars().count())
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    for line in table {
+        let cells: Vec<String> = line
+            .iter()
+            .zip(&widths)
+            .enumerate()
+            .map(|(c, (cell, &w))| {
+                if c == 0 {
+                    format!("{cell:w$}")
+                } else {
+                    format!("{cell:>w$}")
+                }
+            })
+            .collect();
+        lines.push(cells.join("  "));
+    }
+    lines
 }
 
 /// For each (method, views) with probabilities, the threshold of `candidates` with the

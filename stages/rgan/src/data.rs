@@ -7,7 +7,7 @@ use arrow_array::{RecordBatch, StringArray, UInt32Array};
 use burn::tensor::{Device, Tensor, TensorData};
 use volgrasp_api::{StageError, column};
 use volgrasp_geometry::{GridSpec, VoxelGrid};
-use volgrasp_reconstruction::view_subset;
+use volgrasp_reconstruction::{Member, view_subset};
 use volgrasp_voxels::{grid_specs, read_grid, read_grid_column};
 
 use crate::model::Generator;
@@ -16,19 +16,19 @@ use crate::model::Generator;
 /// empty) and its solid.
 pub struct Example {
     pub object_id: String,
-    pub category: String,
+    pub member: Member,
     pub spec: GridSpec,
     pub views: Vec<VoxelGrid>,
     pub free: Vec<VoxelGrid>,
     pub truth: VoxelGrid,
 }
 
-/// The objects of `wanted` (id → category), sorted by id, from a `partials` grids table
+/// The objects of `wanted`, sorted by id, from a `partials` grids table
 /// and a `voxels` grids table.
 pub fn examples(
     partials: &RecordBatch,
     truth: &RecordBatch,
-    wanted: &BTreeMap<String, String>,
+    wanted: &BTreeMap<String, Member>,
 ) -> Result<Vec<Example>, StageError> {
     let ids = column::<StringArray>(partials, "object_id")?;
     let view_index = column::<UInt32Array>(partials, "view")?;
@@ -49,7 +49,7 @@ pub fn examples(
     let specs = grid_specs(truth)?;
     wanted
         .iter()
-        .map(|(id, category)| {
+        .map(|(id, member)| {
             let mut object_views = views.remove(id.as_str()).ok_or_else(|| {
                 StageError::msg(format!(
                     "object `{id}` is in the split but has no partial views: are `partials` and `split` fed by the same objects?"
@@ -68,7 +68,7 @@ pub fn examples(
             let (views, free) = object_views.into_iter().map(|(_, g, f)| (g, f)).unzip();
             Ok(Example {
                 object_id: id.clone(),
-                category: category.clone(),
+                member: member.clone(),
                 spec: specs[id],
                 views,
                 free,

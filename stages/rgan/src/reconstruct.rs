@@ -46,7 +46,7 @@ pub struct Reconstruct;
 impl Stage for Reconstruct {
     type Params = ReconstructParams;
     const KIND: &'static str = "reconstruct";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Reconstructs each held-out object from 1..n of its partial views with a trained generator: occupancy probabilities and the thresholded grid, as a `reconstructions` table.";
     const INPUTS: &'static [Slot] = &[
         Slot::new("model", "the `model` output of an `rgan.train` stage"),
@@ -59,7 +59,7 @@ impl Stage for Reconstruct {
     ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "reconstructions",
-        "object_id, category, method, views, grid box, grid (bit-packed), occupied, probabilities",
+        "object_id, category, split, method, views, grid box, grid (bit-packed), occupied, probabilities",
     )];
 
     fn validate(&self, p: &ReconstructParams) -> Result<(), ParamError> {
@@ -118,7 +118,8 @@ impl Stage for Reconstruct {
                 for (e, probs) in able.iter().zip(predicted) {
                     rows.push(Reconstruction {
                         object_id: e.object_id.clone(),
-                        category: e.category.clone(),
+                        category: e.member.category.clone(),
+                        split: e.member.split.clone(),
                         method: p.method.clone(),
                         views: k,
                         spec: e.spec,

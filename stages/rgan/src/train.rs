@@ -558,6 +558,7 @@ fn split_checkpoint(bytes: &[u8]) -> Option<Vec<&[u8]>> {
 mod tests {
     use super::*;
     use volgrasp_geometry::{GridSpec, VoxelGrid};
+    use volgrasp_reconstruction::Member;
 
     /// Boxes of different sizes and places; each view shows one face layer of the box
     /// (what a depth camera on that side sees).
@@ -600,7 +601,10 @@ mod tests {
                 }
                 Example {
                     object_id: format!("box{i}"),
-                    category: "boxes".into(),
+                    member: Member {
+                        category: "boxes".into(),
+                        split: "train".into(),
+                    },
                     spec: GridSpec::centred(m, 0.32),
                     views: vec![front, side],
                     free: vec![front_free, side_free],
