@@ -346,7 +346,11 @@ fn summary(rows: &[Row], groups: &BTreeMap<GroupKey, Vec<&Row>>, table_views: u3
         }
     }
     splits.sort_by_key(|s| (*s != "test", *s != "unseen", s.to_string()));
-    let width = methods.iter().map(|m| m.len()).max().unwrap_or(0) + 9;
+    let label = |method: &str, split: &str| format!("{method} ({split})");
+    let width = (methods.iter())
+        .flat_map(|m| splits.iter().map(|s| label(m, s).len()))
+        .max()
+        .unwrap_or(0);
     let mut lines = Vec::new();
     for &split in &splits {
         for &method in &methods {
@@ -363,9 +367,9 @@ fn summary(rows: &[Row], groups: &BTreeMap<GroupKey, Vec<&Row>>, table_views: u3
                 })
                 .collect();
             if !cells.is_empty() {
-                let name = format!("{method} ({split})");
                 lines.push(format!(
-                    "{name:width$} IoU/HR/acc % by views: {}",
+                    "{:width$} IoU/HR/acc % by views: {}",
+                    label(method, split),
                     cells.join(", ")
                 ));
             }

@@ -39,8 +39,8 @@ pub struct TrainParams {
     /// Show the network the space each view sees to be empty beside its surface (the
     /// `free` grids of `partials`), so that more views can remove volume as well as add
     /// it. Off by default: the paper's views are surface only. On the quickstart it
-    /// raised the unseen category's IoU at 5 views from 28 % to 42 % but lowered the test
-    /// objects' from 53 % to 44 % (README).
+    /// raised the unseen category's IoU at 5 views from 21 % to 39 % but lowered the test
+    /// objects' from 52 % to 41 % (README).
     pub free_space: bool,
     pub epochs: usize,
     pub batch_size: usize,
