@@ -36,11 +36,9 @@ impl DepthView {
         if c.z <= 1e-6 {
             return false;
         }
-        let (u, v) = (self.fx * c.x / c.z + self.cx, self.fy * c.y / c.z + self.cy);
-        if u < 0.0 || v < 0.0 || u >= self.width as f64 || v >= self.height as f64 {
+        let Some((u, v)) = self.pixel(&c) else {
             return false; // outside the image: not seen
-        }
-        let (u, v) = (u as usize, v as usize);
+        };
         let d = self.depth[v * self.width + u];
         if d == 0.0 {
             self.background(u, v)
@@ -48,9 +46,15 @@ impl DepthView {
             c.z < d - tolerance
         }
     }
-}
 
-impl DepthView {
+    /// The pixel a point in front of the camera (camera frame) projects to, if it is in
+    /// the image.
+    fn pixel(&self, c: &Point3<f64>) -> Option<(usize, usize)> {
+        let (u, v) = (self.fx * c.x / c.z + self.cx, self.fy * c.y / c.z + self.cy);
+        let inside = u >= 0.0 && v >= 0.0 && u < self.width as f64 && v < self.height as f64;
+        inside.then_some((u as usize, v as usize))
+    }
+
     /// The view in row `row` of a `scans` `views` table, its depth image rebuilt by
     /// projecting each point back to its pixel.
     pub fn from_scan(scans: &RecordBatch, row: usize) -> Result<DepthView, StageError> {
@@ -85,12 +89,10 @@ impl DepthView {
                 p[1] as f64,
                 p[2] as f64,
             ));
-            let (u, w) = (
-                (v.fx * c.x / c.z + v.cx).floor(),
-                (v.fy * c.y / c.z + v.cy).floor(),
-            );
-            if c.z > 0.0 && u >= 0.0 && w >= 0.0 && (u as usize) < width && (w as usize) < height {
-                let d = &mut v.depth[w as usize * width + u as usize];
+            if c.z > 0.0
+                && let Some((u, w)) = v.pixel(&c)
+            {
+                let d = &mut v.depth[w * width + u];
                 if *d == 0.0 || c.z < *d {
                     *d = c.z;
                 }

@@ -277,9 +277,8 @@ impl Stage for Partials {
                 Ok((*spec, (grid, free)))
             })
             .collect::<Result<_, StageError>>()?;
-        let (specs, grids): (Vec<GridSpec>, Vec<(VoxelGrid, VoxelGrid)>) =
+        let (specs, (grids, free)): (Vec<GridSpec>, (Vec<VoxelGrid>, Vec<VoxelGrid>)) =
             grids.into_iter().unzip();
-        let (grids, free): (Vec<VoxelGrid>, Vec<VoxelGrid>) = grids.into_iter().unzip();
         let mean =
             grids.iter().map(|g| g.count()).sum::<usize>() as f64 / grids.len().max(1) as f64;
         let table = TableBuilder::new()
