@@ -10,16 +10,20 @@
 //!   locks/<key>.lock              held while a stage computes, so two runs compute it once
 //!   tmp/                          files being written; renamed into place when complete
 //!   lock                          shared by runs, exclusive for `gc`
+//!   .volgrasp-cache               the marker: `gc` and `verify` touch no folder without it
 //! ```
 //! Every write goes to `tmp/`, is fsynced, then renamed: a crash leaves either the old
 //! state or the new one. Every read of an artifact checks its hash.
+//!
+//! Names read back from disk (manifest keys, output hashes, run-record keys) are checked to
+//! be content hashes before they name a file, and walks over the cache never follow a
+//! symbolic link: a crafted cache cannot make volgrasp read, write or delete outside it.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use arrow_array::RecordBatch;
 use arrow_ipc::CompressionType;
@@ -27,6 +31,8 @@ use arrow_ipc::reader::FileReader;
 use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
 use serde::{Deserialize, Serialize};
 
+const MARKER: &str = ".volgrasp-cache";
+const README_TITLE: &str = "# volgrasp cache";
 const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, the checkpoints of interrupted long stages under `checkpoints/`, and the latest run of each pipeline variant under `runs/`.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
 
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +45,14 @@ pub enum CacheError {
     Corrupt { path: String, why: String },
     #[error("{0}")]
     Busy(String),
+    #[error("{0}")]
+    NotACache(String),
+}
+
+/// Whether `s` can be a blake3 content hash or cache key as volgrasp writes them: 64
+/// lowercase hex digits. Anything else read from disk is refused before it names a file.
+pub fn is_hash(s: &str) -> bool {
+    s.len() == 64 && s.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
 }
 
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> CacheError + '_ {
@@ -103,6 +117,8 @@ pub struct GcReport {
 pub struct VerifyReport {
     pub checked: usize,
     pub bad: Vec<String>,
+    /// Files `--repair` removed so that the next run recomputes them.
+    pub repaired: Vec<PathBuf>,
 }
 
 #[derive(Clone)]
@@ -110,11 +126,14 @@ pub struct Cache {
     root: Arc<PathBuf>,
 }
 
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
 impl Cache {
-    /// The cache at `root`, created if absent.
+    /// The cache at `root`, created if absent. A folder that holds other things and is not
+    /// a volgrasp cache is refused rather than filled.
     pub fn open(root: &Path) -> Result<Cache, CacheError> {
+        let is_new = fs::read_dir(root).map_or(true, |mut d| d.next().is_none());
+        if !is_new && !is_cache(root) {
+            return Err(not_a_cache(root));
+        }
         for dir in ["artifacts", "stages", "runs", "locks", "tmp"] {
             fs::create_dir_all(root.join(dir)).map_err(io_err(root))?;
         }
@@ -122,9 +141,32 @@ impl Cache {
         if !readme.exists() {
             let _ = fs::write(&readme, README);
         }
+        let marker = root.join(MARKER);
+        if !marker.exists() {
+            fs::write(&marker, "1\n").map_err(io_err(&marker))?;
+        }
         Ok(Cache {
             root: Arc::new(root.to_path_buf()),
         })
+    }
+
+    /// An existing cache, for commands that remove or judge files (`gc`, `verify`): creates
+    /// nothing, and refuses a folder without the cache's marker or whose folders are links.
+    pub fn open_existing(root: &Path) -> Result<Cache, CacheError> {
+        if !is_cache(root) {
+            return Err(not_a_cache(root));
+        }
+        for dir in ["artifacts", "stages", "runs", "locks", "tmp", "checkpoints"] {
+            let path = root.join(dir);
+            if fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()) {
+                return Err(CacheError::NotACache(format!(
+                    "{} is a symbolic link; volgrasp does not follow links out of its cache \
+                     (replace it with the folder it points to)",
+                    path.display()
+                )));
+            }
+        }
+        Cache::open(root)
     }
 
     pub fn root(&self) -> &Path {
@@ -161,18 +203,22 @@ impl Cache {
         Ok(file)
     }
 
-    /// Blocks while another process computes stage `key`; returns `true` if it had to wait.
-    pub fn lock_stage(&self, key: &str) -> Result<(File, bool), CacheError> {
+    /// Blocks while another process computes stage `key`, calling `on_wait` first if it
+    /// has to wait.
+    pub fn lock_stage(&self, key: &str, on_wait: impl FnOnce()) -> Result<File, CacheError> {
         let path = self.root.join("locks").join(format!("{key}.lock"));
         let file = self.lock_file(&path)?;
         if file.try_lock().is_ok() {
-            return Ok((file, false));
+            return Ok(file);
         }
+        on_wait();
         file.lock().map_err(io_err(&path))?;
-        Ok((file, true))
+        Ok(file)
     }
 
+    /// Where the artifact `hash` lives; `hash` must have passed [`is_hash`].
     pub fn artifact_path(&self, hash: &str) -> PathBuf {
+        debug_assert!(is_hash(hash), "artifact name {hash:?} is not a hash");
         self.root
             .join("artifacts")
             .join(&hash[..2])
@@ -185,6 +231,7 @@ impl Cache {
     }
 
     fn manifest_path(&self, key: &str) -> PathBuf {
+        debug_assert!(is_hash(key), "manifest name {key:?} is not a hash");
         self.root
             .join("stages")
             .join(&key[..2])
@@ -198,25 +245,32 @@ impl Cache {
             .join(format!("{variant}.json"))
     }
 
-    /// Writes `bytes` to `path` so that `path` is never seen half-written.
+    /// Writes `bytes` to `path` so that `path` is never seen half-written. The temporary
+    /// file is created exclusively (two processes cannot share one) and removed if the
+    /// write fails.
     fn write_atomic(&self, path: &Path, bytes: &[u8]) -> Result<(), CacheError> {
         let dir = path.parent().expect("cache paths have a parent");
-        fs::create_dir_all(dir).map_err(io_err(dir))?;
-        let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-        let temp = self
-            .root
-            .join("tmp")
-            .join(format!("{}-{n}.tmp", std::process::id()));
-        let mut file = File::create(&temp).map_err(io_err(&temp))?;
-        file.write_all(bytes)
-            .and_then(|_| file.sync_all())
-            .map_err(io_err(&temp))?;
-        drop(file);
-        fs::rename(&temp, path).map_err(io_err(path))?;
-        // Make the rename itself durable.
-        if let Ok(d) = File::open(dir) {
-            let _ = d.sync_all();
+        if !dir.is_dir() {
+            fs::create_dir_all(dir).map_err(io_err(dir))?;
+            // Make the new shard folder itself durable.
+            if let Some(parent) = dir.parent() {
+                sync_dir(parent);
+            }
         }
+        let tmp = self.root.join("tmp");
+        let mut temp = tempfile::Builder::new()
+            .suffix(".tmp")
+            .tempfile_in(&tmp)
+            .map_err(io_err(&tmp))?;
+        temp.write_all(bytes)
+            .and_then(|_| temp.as_file().sync_all())
+            .map_err(io_err(temp.path()))?;
+        temp.persist(path).map_err(|e| CacheError::Io {
+            path: path.display().to_string(),
+            source: e.error,
+        })?;
+        // Make the rename itself durable.
+        sync_dir(dir);
         Ok(())
     }
 
@@ -241,6 +295,12 @@ impl Cache {
 
     /// Reads a table, checking that its bytes still hash to its name.
     pub fn read_artifact(&self, hash: &str) -> Result<RecordBatch, CacheError> {
+        if !is_hash(hash) {
+            return Err(CacheError::Corrupt {
+                path: format!("artifact {hash:?}"),
+                why: "its name is not a content hash".into(),
+            });
+        }
         let path = self.artifact_path(hash);
         let shown = path.display().to_string();
         let bytes = match fs::read(&path) {
@@ -274,16 +334,21 @@ impl Cache {
 
     /// Deletes a corrupt artifact (the run has reported it) so that it is rewritten.
     pub fn discard(&self, hash: &str) {
-        let _ = fs::remove_file(self.artifact_path(hash));
+        if is_hash(hash) {
+            let _ = fs::remove_file(self.artifact_path(hash));
+        }
     }
 
-    /// The manifest of stage `key`, if it exists and parses. A manifest that does not
-    /// parse is treated as absent (the stage recomputes and rewrites it).
+    /// The manifest of stage `key`, if it exists, parses and names only content hashes. A
+    /// manifest that does not is treated as absent (the stage recomputes and rewrites it).
     pub fn manifest(&self, key: &str) -> Option<Manifest> {
+        if !is_hash(key) {
+            return None;
+        }
         let bytes = fs::read(self.manifest_path(key)).ok()?;
         serde_json::from_slice::<Manifest>(&bytes)
             .ok()
-            .filter(|m| m.key == key)
+            .filter(|m| m.key == key && m.names_only_hashes())
     }
 
     /// Whether every output of `manifest` is on disk at its recorded size (cheap: no
@@ -301,50 +366,56 @@ impl Cache {
     }
 
     pub fn remove_manifest(&self, key: &str) {
-        let _ = fs::remove_file(self.manifest_path(key));
+        if is_hash(key) {
+            let _ = fs::remove_file(self.manifest_path(key));
+        }
     }
 
+    /// Records a run; an unchanged record is not rewritten, so a fully cached rerun writes
+    /// nothing (and works on a full disk).
     pub fn write_run(&self, record: &RunRecord) -> Result<(), CacheError> {
+        if self.read_run(&record.pipeline, &record.variant).as_ref() == Some(record) {
+            return Ok(());
+        }
         let bytes = serde_json::to_vec_pretty(record).expect("run records serialize");
         self.write_atomic(&self.run_path(&record.pipeline, &record.variant), &bytes)
     }
 
     pub fn read_run(&self, pipeline: &str, variant: &str) -> Option<RunRecord> {
-        serde_json::from_slice(&fs::read(self.run_path(pipeline, variant)).ok()?).ok()
+        parse_run(&fs::read(self.run_path(pipeline, variant)).ok()?).ok()
     }
 
-    fn runs(&self) -> Vec<RunRecord> {
+    /// Every run record; one that does not parse is an error, since `gc` would otherwise
+    /// delete everything it protects.
+    fn runs(&self) -> Result<Vec<RunRecord>, CacheError> {
         let mut records = Vec::new();
-        for pipeline in fs::read_dir(self.root.join("runs"))
-            .into_iter()
-            .flatten()
-            .flatten()
-        {
-            for file in fs::read_dir(pipeline.path())
-                .into_iter()
-                .flatten()
-                .flatten()
-            {
-                if let Ok(bytes) = fs::read(file.path())
-                    && let Ok(r) = serde_json::from_slice::<RunRecord>(&bytes)
-                {
-                    records.push(r);
-                }
-            }
+        for path in self.files_under("runs") {
+            let bytes = fs::read(&path).map_err(io_err(&path))?;
+            let record = parse_run(&bytes).map_err(|why| CacheError::Corrupt {
+                path: path.display().to_string(),
+                why: format!(
+                    "run record {why}; fix or delete it (gc would otherwise remove the results it keeps)"
+                ),
+            })?;
+            records.push(record);
         }
-        records
+        Ok(records)
     }
 
+    /// The files under `dir`, never following a symbolic link (a link is listed as a file:
+    /// removing it removes the link, not what it points to).
     fn files_under(&self, dir: &str) -> Vec<PathBuf> {
         let mut out = Vec::new();
         let mut stack = vec![self.root.join(dir)];
         while let Some(d) = stack.pop() {
+            if fs::symlink_metadata(&d).is_ok_and(|m| m.file_type().is_symlink()) {
+                continue;
+            }
             for entry in fs::read_dir(&d).into_iter().flatten().flatten() {
                 let path = entry.path();
-                if path.is_dir() {
-                    stack.push(path)
-                } else {
-                    out.push(path)
+                match entry.file_type() {
+                    Ok(t) if t.is_dir() => stack.push(path),
+                    _ => out.push(path),
                 }
             }
         }
@@ -357,7 +428,7 @@ impl Cache {
     pub fn gc(&self, dry_run: bool) -> Result<GcReport, CacheError> {
         let _lock = self.lock_exclusive()?;
         let keys: BTreeSet<String> = self
-            .runs()
+            .runs()?
             .into_iter()
             .flat_map(|r| r.stages.into_iter().map(|(_, k)| k))
             .collect();
@@ -396,30 +467,50 @@ impl Cache {
         Ok(report)
     }
 
-    /// Hashes every artifact and parses every manifest; names each bad file.
-    pub fn verify(&self) -> VerifyReport {
+    /// Hashes every artifact, parses every manifest and run record; names each bad file.
+    /// With `repair`, removes bad artifacts and the manifests that need them, so the next
+    /// run recomputes those stages instead of trusting a file of the right size.
+    pub fn verify(&self, repair: bool) -> Result<VerifyReport, CacheError> {
+        let _lock = if repair {
+            Some(self.lock_exclusive()?)
+        } else {
+            None
+        };
         let mut report = VerifyReport::default();
+        let mut bad_artifacts = BTreeSet::new();
         for path in self.files_under("artifacts") {
             report.checked += 1;
-            let name = path
-                .file_stem()
-                .and_then(|s| s.to_str())
-                .unwrap_or("")
-                .to_string();
-            if let Err(e) = self.read_artifact(&name) {
-                report.bad.push(e.to_string());
+            let name = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            let named_right = path.extension().is_some_and(|e| e == "arrow") && is_hash(name);
+            let problem = if named_right {
+                self.read_artifact(name).err().map(|e| e.to_string())
+            } else {
+                Some(format!("{}: not a cache file", path.display()))
+            };
+            if let Some(problem) = problem {
+                report.bad.push(problem);
+                bad_artifacts.insert(name.to_string());
+                report.repaired.push(path);
             }
         }
         for path in self.files_under("stages") {
             report.checked += 1;
             let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-            match self.manifest(key) {
-                None => report
-                    .bad
-                    .push(format!("{}: manifest does not parse", path.display())),
+            let broken = match self.manifest(key) {
+                None => {
+                    report.bad.push(format!(
+                        "{}: not a manifest volgrasp wrote (does not parse, or names files that are not hashes)",
+                        path.display()
+                    ));
+                    true
+                }
                 Some(m) => {
+                    let mut broken = false;
                     for (name, a) in &m.outputs {
-                        if !self.artifact_path(&a.hash).exists() {
+                        if bad_artifacts.contains(&a.hash) {
+                            broken = true;
+                        } else if !self.artifact_path(&a.hash).exists() {
+                            broken = true;
                             report.bad.push(format!(
                                 "{}: output `{name}` ({}) is missing",
                                 path.display(),
@@ -427,10 +518,84 @@ impl Cache {
                             ));
                         }
                     }
+                    broken
+                }
+            };
+            if broken {
+                report.repaired.push(path);
+            }
+        }
+        let runs = self.files_under("runs");
+        for path in &runs {
+            report.checked += 1;
+            match fs::read(path)
+                .map_err(|e| e.to_string())
+                .and_then(|b| parse_run(&b))
+            {
+                Err(why) => report
+                    .bad
+                    .push(format!("{}: run record {why}", path.display())),
+                Ok(record) => {
+                    for (stage, key) in &record.stages {
+                        if !self.manifest_path(key).exists() {
+                            report.bad.push(format!(
+                                "{}: stage `{stage}` ({}) has no manifest: its result was deleted",
+                                path.display(),
+                                &key[..12]
+                            ));
+                        }
+                    }
                 }
             }
         }
-        report
+        if repair {
+            for path in &report.repaired {
+                fs::remove_file(path).map_err(io_err(path))?;
+            }
+        } else {
+            report.repaired.clear();
+        }
+        Ok(report)
+    }
+}
+
+impl Manifest {
+    /// Whether every file this manifest names is a content hash (so it names a file in
+    /// the cache, never `../` or an absolute path).
+    fn names_only_hashes(&self) -> bool {
+        self.outputs.values().all(|a| is_hash(&a.hash))
+            && self.inputs.values().all(|i| is_hash(&i.hash))
+    }
+}
+
+fn parse_run(bytes: &[u8]) -> Result<RunRecord, String> {
+    let record: RunRecord =
+        serde_json::from_slice(bytes).map_err(|e| format!("does not parse: {e}"))?;
+    match record.stages.iter().find(|(_, key)| !is_hash(key)) {
+        Some((stage, key)) => Err(format!(
+            "names stage `{stage}` by {key:?}, which is not a key"
+        )),
+        None => Ok(record),
+    }
+}
+
+fn is_cache(root: &Path) -> bool {
+    root.join(MARKER).is_file()
+        // Caches written before the marker existed start their README with its title.
+        || fs::read_to_string(root.join("README.md")).is_ok_and(|t| t.starts_with(README_TITLE))
+}
+
+fn not_a_cache(root: &Path) -> CacheError {
+    CacheError::NotACache(format!(
+        "{} is not a volgrasp cache (it has no {MARKER} file) and is not empty; \
+         pass --cache with a new or empty folder, or the folder of an existing cache",
+        root.display()
+    ))
+}
+
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = File::open(dir) {
+        let _ = d.sync_all();
     }
 }
 

@@ -10,6 +10,7 @@ use arrow_array::{Array, RecordBatch};
 use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::cache::Cache;
+use crate::output::{errln, out, outln};
 use crate::pipeline::{PipelineFile, Plan};
 use crate::progress::Reporter;
 use crate::registry::Registry;
@@ -119,7 +120,12 @@ enum Command {
         dry_run: bool,
     },
     /// Check every cached file; exit non-zero naming the bad ones.
-    Verify,
+    Verify {
+        /// Remove the bad files (and the manifests that need them) so the next run
+        /// recomputes those stages.
+        #[arg(long)]
+        repair: bool,
+    },
     /// List stage kinds with their inputs, outputs and default params.
     Kinds { kind: Option<String> },
 }
@@ -135,7 +141,7 @@ pub fn main_with(registry: Registry) -> ExitCode {
     match dispatch(cli, &registry) {
         Ok(code) => code,
         Err(message) => {
-            eprintln!("{}", message.trim_end());
+            errln!("{}", message.trim_end());
             ExitCode::FAILURE
         }
     }
@@ -155,6 +161,10 @@ fn open_cache(dir: &Path) -> Result<Cache, String> {
     Cache::open(dir).map_err(|e| format!("error: cannot open the cache: {e}"))
 }
 
+fn open_existing_cache(dir: &Path) -> Result<Cache, String> {
+    Cache::open_existing(dir).map_err(|e| format!("error: {e}"))
+}
+
 fn cancel_flag() -> &'static AtomicBool {
     static CANCEL: AtomicBool = AtomicBool::new(false);
     static INSTALLED: std::sync::Once = std::sync::Once::new();
@@ -162,10 +172,10 @@ fn cancel_flag() -> &'static AtomicBool {
         let _ = ctrlc::set_handler(|| {
             if CANCEL.swap(true, Ordering::SeqCst) {
                 // A second Ctrl-C: stop now. Writes are atomic, so the cache stays whole.
-                eprintln!("\nstopped");
+                errln!("\nstopped");
                 std::process::exit(130);
             }
-            eprintln!("\ninterrupting: finishing the running stages' current step (Ctrl-C again to stop at once)");
+            errln!("\ninterrupting: finishing the running stages' current step (Ctrl-C again to stop at once)");
         });
     });
     &CANCEL
@@ -218,7 +228,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 }
             }
             if json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::to_string_pretty(&reports).expect("reports serialize")
                 );
@@ -234,7 +244,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                     .iter()
                     .flat_map(|r| r.stages.iter().filter_map(|s| s.key.clone()))
                     .collect();
-                println!(
+                outln!(
                     "sweep: {} runs, {} distinct stage keys, {executed} stage executions",
                     reports.len(),
                     distinct.len()
@@ -251,7 +261,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let cache = open_cache(&cli.cache)?;
             let report = run::status(&plan, &cache);
             if json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::to_string_pretty(&report).expect("reports serialize")
                 );
@@ -264,7 +274,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let file = PipelineFile::load(&pipeline).map_err(|e| e.to_string())?;
             file.check(registry).map_err(|e| e.to_string())?;
             let plan = file.plan(registry, None).map_err(|e| e.to_string())?;
-            println!(
+            outln!(
                 "{}: ok ({} stages, {} variants)",
                 pipeline.display(),
                 plan.stages.len(),
@@ -278,7 +288,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             format,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
-            print!("{}", dag(&plan, format));
+            out!("{}", dag(&plan, format));
             Ok(ExitCode::SUCCESS)
         }
         Command::Show {
@@ -294,19 +304,19 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let (table, path, name) = output_table(&plan, &cache, &stage, output.as_deref())?;
             match format {
                 RowFormat::Table => {
-                    println!(
+                    outln!(
                         "{stage}.{name}: {} rows, file {}",
                         table.num_rows(),
                         path.display()
                     );
-                    println!("schema:");
+                    outln!("schema:");
                     for f in table.schema().fields() {
-                        println!("  {}: {}", f.name(), f.data_type());
+                        outln!("  {}: {}", f.name(), f.data_type());
                     }
-                    print!("{}", preview(&table, rows));
+                    out!("{}", preview(&table, rows));
                 }
-                RowFormat::Csv => print!("{}", to_csv(&table)),
-                RowFormat::Json => println!(
+                RowFormat::Csv => out!("{}", to_csv(&table)),
+                RowFormat::Json => outln!(
                     "{}",
                     serde_json::to_string(&to_json_rows(&table)).expect("rows serialize")
                 ),
@@ -327,17 +337,17 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let (table, _, _) = output_table(&plan, &cache, &stage, output.as_deref())?;
             let line = crate::export::export(&table, &object, view, &out)
                 .map_err(|e| format!("error: {e}"))?;
-            println!("{line}");
+            outln!("{line}");
             Ok(ExitCode::SUCCESS)
         }
         Command::Gc { dry_run } => {
-            let cache = open_cache(&cli.cache)?;
+            let cache = open_existing_cache(&cli.cache)?;
             let r = cache.gc(dry_run).map_err(|e| format!("error: {e}"))?;
             let verb = if dry_run { "would remove" } else { "removed" };
             for p in r.manifests.iter().chain(&r.artifacts) {
-                println!("{verb} {}", p.display());
+                outln!("{verb} {}", p.display());
             }
-            println!(
+            outln!(
                 "{verb} {} artifacts ({:.1} MB), {} manifests, {} temporary files",
                 r.artifacts.len(),
                 r.bytes as f64 / 1e6,
@@ -346,14 +356,20 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             );
             Ok(ExitCode::SUCCESS)
         }
-        Command::Verify => {
-            let cache = open_cache(&cli.cache)?;
-            let r = cache.verify();
+        Command::Verify { repair } => {
+            let cache = open_existing_cache(&cli.cache)?;
+            let r = cache.verify(repair).map_err(|e| format!("error: {e}"))?;
             for bad in &r.bad {
-                println!("bad: {bad}");
+                outln!("bad: {bad}");
             }
-            println!("{} files checked, {} bad", r.checked, r.bad.len());
-            Ok(if r.bad.is_empty() {
+            for path in &r.repaired {
+                outln!("removed {}", path.display());
+            }
+            outln!("{} files checked, {} bad", r.checked, r.bad.len());
+            if !r.repaired.is_empty() {
+                outln!("the next run recomputes the stages whose files were removed");
+            }
+            Ok(if r.bad.is_empty() || repair {
                 ExitCode::SUCCESS
             } else {
                 ExitCode::FAILURE
@@ -364,20 +380,20 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 .iter()
                 .filter(|k| kind.as_deref().is_none_or(|n| n == k.kind()))
             {
-                println!("{} (version {})\n  {}", k.kind(), k.version(), k.doc());
+                outln!("{} (version {})\n  {}", k.kind(), k.version(), k.doc());
                 for s in k.inputs() {
-                    println!("  in  {}: {}", s.name, s.doc);
+                    outln!("  in  {}: {}", s.name, s.doc);
                 }
                 for s in k.outputs() {
-                    println!("  out {}: {}", s.name, s.doc);
+                    outln!("  out {}: {}", s.name, s.doc);
                 }
                 if let Some(params) = k.default_params().as_object().filter(|p| !p.is_empty()) {
-                    println!("  params (defaults):");
+                    outln!("  params (defaults):");
                     for (name, value) in params {
-                        println!("    {name} = {value}");
+                        outln!("    {name} = {value}");
                     }
                 }
-                println!();
+                outln!();
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -390,13 +406,13 @@ fn run_one(plan: &Plan, cache: &Cache, jobs: usize, json: bool) -> Result<ExitCo
     match run::run(plan, cache, jobs, &reporter, cancel_flag()) {
         Ok(report) => {
             if json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::to_string_pretty(&report).expect("reports serialize")
                 );
             } else {
                 print_report(&report, Some(started.elapsed().as_secs_f64()));
-                println!(
+                outln!(
                     "\nresults: `volgrasp show {} STAGE` prints a stage's output; files under {}",
                     plan.file.display(),
                     cache.root().display()
@@ -408,7 +424,7 @@ fn run_one(plan: &Plan, cache: &Cache, jobs: usize, json: bool) -> Result<ExitCo
             let interrupted = matches!(e, RunError::Cancelled { .. });
             let message = run_error(e);
             if interrupted {
-                eprintln!("{message}");
+                errln!("{message}");
                 return Ok(ExitCode::from(130));
             }
             Err(message)
@@ -454,14 +470,18 @@ fn print_report(report: &Report, wall: Option<f64>) {
         .max()
         .unwrap_or(4)
         .max(4);
-    println!("{} / {}", report.pipeline, report.variant);
-    println!(
+    outln!("{} / {}", report.pipeline, report.variant);
+    outln!(
         "  {:width$}  {:kind_width$}  {:8}  {:>8}  {:8}  reasons",
-        "stage", "kind", "state", "seconds", "key"
+        "stage",
+        "kind",
+        "state",
+        "seconds",
+        "key"
     );
     for s in &report.stages {
         let key = s.key.as_deref().map_or("-", |k| &k[..8]);
-        println!(
+        outln!(
             "  {:width$}  {:kind_width$}  {:8}  {:>8.2}  {:8}  {}",
             s.name,
             s.kind,
@@ -478,7 +498,7 @@ fn print_report(report: &Report, wall: Option<f64>) {
         .count();
     let cached = report.stages.iter().filter(|s| s.state == "cached").count();
     if let Some(wall) = wall {
-        println!("{executed} executed, {cached} cached, {wall:.2} s");
+        outln!("{executed} executed, {cached} cached, {wall:.2} s");
     }
     let summaries: Vec<_> = report
         .stages
@@ -486,10 +506,10 @@ fn print_report(report: &Report, wall: Option<f64>) {
         .filter(|s| !s.summary.is_empty())
         .collect();
     if !summaries.is_empty() {
-        println!("\nsummary:");
+        outln!("\nsummary:");
         for s in summaries {
             for line in &s.summary {
-                println!("  {:width$}  {line}", s.name);
+                outln!("  {:width$}  {line}", s.name);
             }
         }
     }

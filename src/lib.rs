@@ -6,6 +6,7 @@ pub mod cache;
 pub mod cli;
 pub mod diagnostic;
 pub mod export;
+mod output;
 pub mod pipeline;
 pub mod progress;
 pub mod registry;

@@ -238,9 +238,33 @@ impl PipelineFile {
             }
         }
 
-        let mut name = path
+        // The name names a folder of run records: a file stem that is not a valid name
+        // (spaces, dots, `..`) is made one.
+        let mut name: String = path
             .file_stem()
-            .map_or("pipeline".into(), |s| s.to_string_lossy().into_owned());
+            .map_or("pipeline".into(), |s| s.to_string_lossy().into_owned())
+            .chars()
+            .map(|c| if valid_name(&c.to_string()) { c } else { '_' })
+            .collect();
+        for section in ["pipeline", "stage", "variant"] {
+            if let Some(v) = values.get(section).filter(|v| !v.is_table()) {
+                let span = doc
+                    .iter()
+                    .find(|(k, _)| k.get_ref().as_ref() == section)
+                    .map(|(k, _)| k.span())
+                    .unwrap_or(0..0);
+                errors.push(
+                    diag(
+                        span,
+                        format!("`{section}` must be a table, not {}", type_name(v)),
+                    )
+                    .help(format!(
+                        "write a [{section}] section{}",
+                        if section == "pipeline" { "" } else { ".NAME" }
+                    )),
+                );
+            }
+        }
         let mut seed = 0u64;
         if let (Some(table), Some(toml::Value::Table(values))) =
             (subtable(doc, "pipeline"), values.get("pipeline"))
@@ -254,6 +278,10 @@ impl PipelineFile {
                         format!("pipeline name `{s}` must be letters, digits, `_` or `-`"),
                     )),
                     ("seed", toml::Value::Integer(i)) if *i >= 0 => seed = *i as u64,
+                    ("seed", toml::Value::Integer(i)) => errors.push(diag(
+                        vspan,
+                        format!("seed must be a non-negative integer, not {i}"),
+                    )),
                     ("seed", v) => errors.push(diag(
                         vspan,
                         format!("seed must be a non-negative integer, not {}", type_name(v)),
@@ -322,6 +350,9 @@ impl PipelineFile {
                             (v, _) => errors.push(diag(vspan, format!("`in` must be a table such as {{ objects = \"objects\" }}, not {}", type_name(v)))),
                         },
                         _ => {
+                            if let Some(f) = non_finite(value) {
+                                errors.push(diag(vspan.clone(), format!("param `{key}` of stage `{stage_name}` is {f}; params must be finite numbers")));
+                            }
                             decl.params.insert(key.clone(), Param { value: value.clone(), key_span: kspan, value_span: vspan });
                         }
                     }
@@ -358,6 +389,11 @@ impl PipelineFile {
                     ));
                     continue;
                 };
+                if !valid_name(variant_name) {
+                    errors.push(diag(name_span.clone(), format!("variant name `{variant_name}` must be letters, digits, `_` or `-` (it names a file of run records)")));
+                } else if variant_name == "base" {
+                    errors.push(diag(name_span.clone(), "`base` names the pipeline without a variant; give this variant another name".into()));
+                }
                 let mut overrides = Vec::new();
                 for (key, value) in entries {
                     let (key_span, value_span) = spans_of(vt, key).unwrap_or_default();
@@ -434,7 +470,9 @@ impl PipelineFile {
     }
 
     /// Resolves the base pipeline or one variant into a runnable plan.
+    /// `--variant base` is the base pipeline, as its run records are named.
     pub fn plan(&self, registry: &Registry, variant: Option<&str>) -> Result<Plan, Errors> {
+        let variant = variant.filter(|v| *v != "base");
         let mut errors = Vec::new();
         let overrides: Vec<&Override> = match variant {
             None => Vec::new(),
@@ -724,6 +762,16 @@ impl PipelineFile {
             },
             stages: ordered,
         })
+    }
+}
+
+/// The first non-finite float in `v` (TOML allows `nan` and `inf`; no param means them).
+fn non_finite(v: &toml::Value) -> Option<f64> {
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => Some(*f),
+        toml::Value::Array(a) => a.iter().find_map(non_finite),
+        toml::Value::Table(t) => t.values().find_map(non_finite),
+        _ => None,
     }
 }
 

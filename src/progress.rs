@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use volgrasp_api::ProgressSink;
 
+use crate::output::errln;
+
 /// The run-wide reporter; one [`StageProgress`] per running stage.
 pub struct Reporter {
     multi: Option<MultiProgress>,
@@ -32,7 +34,7 @@ impl Reporter {
             Some(m) => {
                 let _ = m.println(message);
             }
-            None => eprintln!("{message}"),
+            None => errln!("{message}"),
         }
     }
 
@@ -112,7 +114,7 @@ impl ProgressSink for StageProgress<'_> {
                 p.printed = now;
                 let elapsed = now - p.started;
                 let rate = p.done as f64 / elapsed.as_secs_f64().max(1e-9);
-                eprintln!(
+                errln!(
                     "[{}] {} {}/{} ({:.0}%), {rate:.1}/s, ETA {}",
                     self.name,
                     p.unit,

@@ -34,9 +34,18 @@ impl Registry {
             .with(volgrasp_affordance::Retrieve)
     }
 
-    /// Adds a stage kind; a kind of the same name is replaced.
+    /// Adds a stage kind.
+    ///
+    /// # Panics
+    /// If a kind of the same name is registered: the two would share cache keys, so one
+    /// would be served the other's results. Give a kind of your own its own `KIND`.
     pub fn with<S: Stage>(mut self, stage: S) -> Self {
-        self.kinds.insert(S::KIND, Arc::new(stage));
+        let previous = self.kinds.insert(S::KIND, Arc::new(stage));
+        assert!(
+            previous.is_none(),
+            "stage kind `{}` is registered twice; give your stage kind a name of its own",
+            S::KIND
+        );
         self
     }
 

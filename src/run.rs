@@ -2,6 +2,7 @@
 //! skipped), verification of inputs on read, and `status` (what would run, and why).
 
 use std::collections::BTreeMap;
+use std::panic::AssertUnwindSafe;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -282,16 +283,16 @@ fn execute(
         return cached(m);
     }
     let why = reasons(cache, previous, &stage.name, &parts, &key);
-    let _lock = match cache.lock_stage(&key) {
-        Ok((lock, waited)) => {
-            if waited {
-                reporter.line(&format!(
-                    "[{}] waited for another run computing the same stage",
-                    stage.name
-                ));
-            }
-            lock
-        }
+    let on_wait = || {
+        reporter.line(&format!(
+            "[{}] waiting for another run on stage {} (it computes the same key {})",
+            stage.name,
+            stage.name,
+            &key[..8]
+        ))
+    };
+    let _lock = match cache.lock_stage(&key, on_wait) {
+        Ok(lock) => lock,
         Err(e) => return Outcome::Failed(e.to_string()),
     };
     if let Some(m) = cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
@@ -386,6 +387,17 @@ fn execute(
     Outcome::Done(Box::new(manifest), r)
 }
 
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    let text = panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".into());
+    format!(
+        "internal error (the stage panicked: {text}); please report it with the input that caused it"
+    )
+}
+
 /// Runs `plan` on `cache` with up to `jobs` stages at once. Stages whose key is in the
 /// cache are not run; a corrupt or missing input is set aside and its producer rerun.
 pub fn run(
@@ -435,8 +447,12 @@ pub fn run(
                         let upstream = manifests.clone();
                         let (tx, previous) = (tx.clone(), previous.as_ref());
                         scope.spawn(move || {
-                            let outcome =
-                                execute(plan, i, &upstream, cache, previous, reporter, cancel);
+                            // A panicking stage fails alone: its lock is released as the
+                            // stack unwinds, and the scheduler hears of it like any failure.
+                            let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                                execute(plan, i, &upstream, cache, previous, reporter, cancel)
+                            }))
+                            .unwrap_or_else(|panic| Outcome::Failed(panic_message(&*panic)));
                             let _ = tx.send((i, outcome));
                         });
                     }
@@ -505,6 +521,28 @@ pub fn run(
             })
             .collect(),
     };
+    // Even a failed or cancelled run records what it finished (and keeps what the
+    // previous run recorded for the rest), so `gc` keeps the results it says are cached.
+    let recorded = |name: &str| {
+        previous
+            .as_ref()
+            .and_then(|r| r.stages.iter().find(|(n, _)| n == name))
+            .map(|(_, k)| k.clone())
+    };
+    let stages = report
+        .stages
+        .iter()
+        .filter_map(|s| {
+            let key = s.key.clone().or_else(|| recorded(&s.name))?;
+            Some((s.name.clone(), key))
+        })
+        .collect();
+    let recorded = cache.write_run(&RunRecord {
+        pipeline: plan.pipeline.clone(),
+        variant: plan.variant_label().to_string(),
+        file: plan.file.display().to_string(),
+        stages,
+    });
     if let Some((stage, message)) = failure {
         return Err(RunError::Stage {
             stage,
@@ -516,16 +554,7 @@ pub fn run(
         let finished = status.iter().filter(|s| **s == Status::Done).count();
         return Err(RunError::Cancelled { finished, report });
     }
-    cache.write_run(&RunRecord {
-        pipeline: plan.pipeline.clone(),
-        variant: plan.variant_label().to_string(),
-        file: plan.file.display().to_string(),
-        stages: report
-            .stages
-            .iter()
-            .map(|s| (s.name.clone(), s.key.clone().unwrap_or_default()))
-            .collect(),
-    })?;
+    recorded?;
     Ok(report)
 }
 

@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
+use volgrasp_api::files;
 use volgrasp_geometry::Mesh;
 
 /// Affordance label ids as AffordPose numbers them (2 is unused).
@@ -247,6 +248,44 @@ pub fn parse(path: &str, text: &str) -> Result<Interaction, FormatError> {
     if object.triangles.is_empty() {
         return Err(err(path, "`object_mesh` has no faces"));
     }
+    // Sampling by area needs area; distances of objects a kilometre across overflow the
+    // Chamfer sums (coordinates near 1e200 square to infinity).
+    let area = object.area();
+    if !(area > 1e-12 && area.is_finite()) {
+        return Err(err(
+            path,
+            format!(
+                "`object_mesh` has no surface (area {area:e} m²): all its faces are degenerate"
+            ),
+        ));
+    }
+    let far = object
+        .vertices
+        .iter()
+        .flatten()
+        .fold(0.0f64, |m, c| m.max(c.abs()));
+    if far > 1e3 {
+        return Err(err(
+            path,
+            format!(
+                "`object_mesh` has a coordinate of {far:e}; AffordPose objects are in metres, within a few metres of the origin"
+            ),
+        ));
+    }
+    if hand.vertices.is_empty() {
+        return Err(err(
+            path,
+            "`rhand_mesh` has no vertices: the hand is missing",
+        ));
+    }
+    if translation_mm.iter().any(|x| x.abs() > 1e6) {
+        return Err(err(
+            path,
+            format!(
+                "`rhand_trans` {translation_mm:?} mm puts the palm more than a kilometre from the object"
+            ),
+        ));
+    }
     Ok(Interaction {
         class_name: text_of("class_name")?,
         object_id: String::new(),
@@ -309,8 +348,9 @@ pub struct Dataset {
 }
 
 /// The interaction files under `root` (the `AffordPose` folder or one that contains it),
-/// sorted, each with its object id from the layout.
-pub fn files(root: &Path) -> Result<Vec<(PathBuf, String)>, FormatError> {
+/// sorted, each with its object id from the layout; and the entries named `*.json` in the
+/// layout that are not readable files (a folder, a device, a link loop), as errors.
+pub fn files(root: &Path) -> Result<(Vec<(PathBuf, String)>, Vec<FormatError>), FormatError> {
     let shown = root.display().to_string();
     let layout = "expected AffordPose/<class_name>/<object_id>/<object_id>_<Affordance>/<k>.json";
     if !root.is_dir() {
@@ -321,51 +361,48 @@ pub fn files(root: &Path) -> Result<Vec<(PathBuf, String)>, FormatError> {
     } else {
         root.to_path_buf()
     };
-    let mut out = Vec::new();
-    let listing = |d: &Path| -> Vec<PathBuf> {
-        let mut entries: Vec<PathBuf> = std::fs::read_dir(d)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .map(|e| e.path())
-            .collect();
-        entries.sort();
-        entries
+    // class/object/object_Affordance/k.json, with the interaction folder named after its
+    // object.
+    let object_of = |path: &Path| -> Option<String> {
+        let relative = path.strip_prefix(&root).ok()?;
+        let parts: Vec<_> = relative.iter().map(|c| c.to_string_lossy()).collect();
+        (parts.len() == 4
+            && parts[2].starts_with(&format!("{}_", parts[1]))
+            && path.extension().is_some_and(|e| e == "json"))
+        .then(|| parts[1].to_string())
     };
-    for class in listing(&root).into_iter().filter(|p| p.is_dir()) {
-        for object in listing(&class).into_iter().filter(|p| p.is_dir()) {
-            let id = object.file_name().unwrap().to_string_lossy().into_owned();
-            for interaction in listing(&object).into_iter().filter(|p| p.is_dir()) {
-                let name = interaction
-                    .file_name()
-                    .unwrap()
-                    .to_string_lossy()
-                    .into_owned();
-                if !name.starts_with(&format!("{id}_")) {
-                    continue;
-                }
-                for file in listing(&interaction) {
-                    if file.extension().is_some_and(|e| e == "json") {
-                        out.push((file, id.clone()));
-                    }
-                }
-            }
-        }
-    }
-    if out.is_empty() {
+    let listing = files::regular_files(&root, |p| object_of(p).is_some());
+    let found: Vec<_> = listing
+        .files
+        .into_iter()
+        .filter_map(|f| object_of(&f).map(|id| (f, id)))
+        .collect();
+    if found.is_empty() {
         return Err(err(
             &shown,
             format!("no interaction files found ({layout})"),
         ));
     }
-    Ok(out)
+    let skipped = listing
+        .skipped
+        .into_iter()
+        .map(|why| err(&shown, format!("skipped {why}")))
+        .collect();
+    Ok((found, skipped))
 }
 
 /// Reads every interaction under `root`. A file that does not parse is skipped and
 /// reported, or with `strict` is an error.
 pub fn load(root: &Path, strict: bool) -> Result<Dataset, FormatError> {
-    let mut dataset = Dataset::default();
-    for (file, object_id) in files(root)? {
+    let (files, unreadable) = files(root)?;
+    if strict && let Some(e) = unreadable.first() {
+        return Err(e.clone());
+    }
+    let mut dataset = Dataset {
+        skipped: unreadable,
+        ..Dataset::default()
+    };
+    for (file, object_id) in files {
         let shown = file.display().to_string();
         let parsed = std::fs::read_to_string(&file)
             .map_err(|e| err(&shown, e.to_string()))

@@ -124,6 +124,7 @@ impl Stage for Kb {
         if p.points < 16 {
             return Err(ParamError::new("points", "needs at least 16 points"));
         }
+        volgrasp_api::limits::at_most("points", p.points, 1_000_000, "points")?;
         Ok(())
     }
 
@@ -132,6 +133,7 @@ impl Stage for Kb {
             Source::Named(_) => Ok(Vec::new()),
             Source::Folder { dir } => Ok(affordpose::files(&base.join(dir))
                 .map_err(|e| StageError::msg(e.to_string()))?
+                .0
                 .into_iter()
                 .map(|(f, _)| f)
                 .collect()),
@@ -506,6 +508,7 @@ impl Stage for Retrieve {
         if p.points < 16 {
             return Err(ParamError::new("points", "needs at least 16 points"));
         }
+        volgrasp_api::limits::at_most("points", p.points, 1_000_000, "points")?;
         Ok(())
     }
 

@@ -6,6 +6,7 @@
 //! caches them and hands them on. Stage crates depend on this crate, never on the engine.
 
 mod context;
+pub mod files;
 mod table;
 
 pub use arrow_array;
@@ -195,4 +196,51 @@ fn typed<P: DeserializeOwned>(raw: serde_json::Value) -> Result<P, ParamError> {
         let path = if path == "." { String::new() } else { path };
         ParamError::new(path, err.into_inner().to_string())
     })
+}
+
+/// Limits that keep a param from asking for more than the machine has: a stage checks
+/// them in [`Stage::validate`], so `check` refuses the pipeline instead of the run
+/// aborting on an allocation.
+pub mod limits {
+    use super::ParamError;
+
+    /// Refuses `value` above `max`, naming the param and the limit.
+    pub fn at_most(param: &str, value: usize, max: usize, unit: &str) -> Result<(), ParamError> {
+        if value > max {
+            return Err(ParamError::new(
+                param,
+                format!("{value} {unit} is more than the {max} this stage allows"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The memory a stage may plan to use: the machine's physical memory, or 16 GiB where
+    /// it cannot be read.
+    pub fn memory_bytes() -> u64 {
+        std::fs::read_to_string("/proc/meminfo")
+            .ok()
+            .and_then(|t| {
+                let line = t.lines().find(|l| l.starts_with("MemTotal:"))?;
+                let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+                Some(kib * 1024)
+            })
+            .unwrap_or(16 << 30)
+    }
+
+    /// Refuses a param whose estimated memory (`bytes`, for `what`) exceeds the machine's.
+    pub fn fits_in_memory(param: &str, bytes: f64, what: &str) -> Result<(), ParamError> {
+        let limit = memory_bytes();
+        if bytes > limit as f64 {
+            return Err(ParamError::new(
+                param,
+                format!(
+                    "{what} would need about {:.1} GiB, more than this machine's {:.1} GiB",
+                    bytes / (1u64 << 30) as f64,
+                    limit as f64 / (1u64 << 30) as f64
+                ),
+            ));
+        }
+        Ok(())
+    }
 }

@@ -4,7 +4,7 @@
 //! junk real files contain. Polygons are split into triangle fans.
 
 use std::fs::File;
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
 
 use crate::mesh::Mesh;
@@ -33,19 +33,28 @@ pub fn read_mesh(path: &Path) -> Result<Mesh, MeshError> {
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
-    match extension.as_str() {
-        "obj" => read_obj(path),
-        "stl" => read_stl(path),
-        "ply" => read_ply(path),
-        "off" => read_off(path),
-        other => Err(error(
+    let read = match extension.as_str() {
+        "obj" => read_obj,
+        "stl" => read_stl,
+        "ply" => read_ply,
+        "off" => read_off,
+        other => {
+            return Err(error(
+                path,
+                format!(
+                    "unknown mesh format `.{other}` (volgrasp reads {})",
+                    MESH_EXTENSIONS.join(", ")
+                ),
+            ));
+        }
+    };
+    // The format crates panic on some malformed files; such a file is broken, not a bug.
+    std::panic::catch_unwind(|| read(path)).unwrap_or_else(|_| {
+        Err(error(
             path,
-            format!(
-                "unknown mesh format `.{other}` (volgrasp reads {})",
-                MESH_EXTENSIONS.join(", ")
-            ),
-        )),
-    }
+            format!("not a readable .{extension} file (its parser gave up on it)"),
+        ))
+    })
 }
 
 fn open(path: &Path) -> Result<BufReader<File>, MeshError> {
@@ -88,7 +97,32 @@ fn read_obj(path: &Path) -> Result<Mesh, MeshError> {
     Ok(mesh)
 }
 
+/// A binary STL must hold exactly the triangles its header counts (84 + 50 n bytes); one
+/// that holds more or fewer is truncated or mislabelled, and reading n of them would
+/// silently drop the rest. A file starting with `solid` of another size is ASCII.
+fn check_binary_stl_size(path: &Path) -> Result<(), MeshError> {
+    let mut head = [0u8; 84];
+    let mut file = File::open(path).map_err(|e| error(path, e))?;
+    let size = file.metadata().map_err(|e| error(path, e))?.len();
+    if size < 84 || file.read_exact(&mut head).is_err() {
+        return Ok(()); // too short for binary: the ASCII reader decides
+    }
+    let claimed = u32::from_le_bytes([head[80], head[81], head[82], head[83]]) as u64;
+    let expected = 84 + 50 * claimed;
+    if size != expected && !head.starts_with(b"solid") {
+        return Err(error(
+            path,
+            format!(
+                "binary STL header counts {claimed} triangles ({expected} bytes) but the file has {size} bytes, room for {}; the file is truncated or its header is wrong",
+                (size - 84) / 50
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn read_stl(path: &Path) -> Result<Mesh, MeshError> {
+    check_binary_stl_size(path)?;
     let stl = stl_io::read_stl(&mut open(path)?)
         .map_err(|e| error(path, format!("not a readable STL file ({e})")))?;
     Ok(Mesh {
@@ -105,8 +139,50 @@ fn read_stl(path: &Path) -> Result<Mesh, MeshError> {
     })
 }
 
+/// Every element a PLY header declares takes at least one byte, so a count larger than the
+/// file is a lie; the parser would try to reserve memory for it and abort the process.
+fn check_ply_counts(path: &Path) -> Result<(), MeshError> {
+    let file = File::open(path).map_err(|e| error(path, e))?;
+    let size = file.metadata().map_err(|e| error(path, e))?.len();
+    // A header is text; 64 KiB of it is far more than any real file has.
+    let mut header = Vec::new();
+    BufReader::new(file)
+        .take(64 * 1024)
+        .read_to_end(&mut header)
+        .map_err(|e| error(path, e))?;
+    let header = String::from_utf8_lossy(&header);
+    for line in header.lines().take_while(|l| l.trim() != "end_header") {
+        let mut words = line.split_whitespace();
+        if words.next() != Some("element") {
+            continue;
+        }
+        let (name, count) = (words.next().unwrap_or("?"), words.next().unwrap_or(""));
+        match count.parse::<u64>() {
+            Ok(n) if n <= size => {}
+            Ok(n) => {
+                return Err(error(
+                    path,
+                    format!(
+                        "PLY header declares {n} `{name}` elements, more than the file's {size} bytes can hold"
+                    ),
+                ));
+            }
+            Err(_) => {
+                return Err(error(
+                    path,
+                    format!(
+                        "PLY header declares `{count}` `{name}` elements, which is not a count"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 fn read_ply(path: &Path) -> Result<Mesh, MeshError> {
     use ply_rs::ply::Property;
+    check_ply_counts(path)?;
     let parser = ply_rs::parser::Parser::<ply_rs::ply::DefaultElement>::new();
     let ply = parser
         .read_ply(&mut open(path)?)
@@ -282,6 +358,21 @@ mod tests {
     }
 
     #[test]
+    fn a_binary_stl_whose_header_miscounts_its_triangles_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut bytes = vec![0u8; 80];
+        bytes.extend(1u32.to_le_bytes()); // claims 1 triangle, holds 12
+        bytes.extend(vec![0u8; 50 * 12]);
+        let path = dir.path().join("box.stl");
+        std::fs::write(&path, &bytes).unwrap();
+        let err = read_mesh(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("counts 1 triangles") && err.contains("room for 12"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn broken_files_give_errors_not_panics() {
         let dir = tempfile::tempdir().unwrap();
         for (name, text) in [
@@ -289,6 +380,14 @@ mod tests {
             ("b.ply", "ply\nformat ascii 1.0\nelement vertex 2\n"),
             ("b.stl", "solid\nfacet"),
             ("b.xyz", ""),
+            (
+                "huge.ply",
+                "ply\nformat ascii 1.0\nelement vertex 99999999999999999999999\nproperty float x\nend_header\n",
+            ),
+            (
+                "large.ply",
+                "ply\nformat ascii 1.0\nelement vertex 1000000000000\nproperty float x\nend_header\n0\n",
+            ),
         ] {
             let path = dir.path().join(name);
             std::fs::write(&path, text).unwrap();

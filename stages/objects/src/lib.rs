@@ -7,8 +7,10 @@ use std::path::{Path, PathBuf};
 use arrow_array::types::{Float64Type, UInt32Type};
 use arrow_array::{Float64Array, RecordBatch, StringArray, UInt32Array};
 use serde::{Deserialize, Serialize};
+use volgrasp_api::files::{self, Listing};
 use volgrasp_api::{
-    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, list_column,
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, limits,
+    list_column,
 };
 use volgrasp_geometry::io::{MESH_EXTENSIONS, read_mesh};
 use volgrasp_geometry::{Mesh, RepairReport};
@@ -114,6 +116,14 @@ impl Stage for Objects {
         if p.segments < 6 {
             return Err(ParamError::new("segments", "needs at least 6 segments"));
         }
+        // A part has up to about segments² triangles: 4096 gives meshes of millions.
+        limits::at_most("segments", p.segments, 4096, "segments")?;
+        limits::at_most(
+            "per_category",
+            p.per_category,
+            100_000,
+            "objects per category",
+        )?;
         if !(p.scale > 0.0 && p.scale.is_finite()) {
             return Err(ParamError::new(
                 "scale",
@@ -126,7 +136,7 @@ impl Stage for Objects {
     fn external_files(&self, p: &ObjectsParams, base: &Path) -> Result<Vec<PathBuf>, StageError> {
         match &p.source {
             Source::Named(_) => Ok(Vec::new()),
-            Source::Folder { dir } => mesh_files(&base.join(dir)),
+            Source::Folder { dir } => Ok(mesh_listing(&base.join(dir))?.files),
         }
     }
 
@@ -179,50 +189,52 @@ fn builtin(p: &ObjectsParams, ctx: &Context) -> Result<Vec<MeshRow>, StageError>
     Ok(entries)
 }
 
-/// Mesh files under `dir`, sorted, so the cache key and the output order are stable.
-fn mesh_files(dir: &Path) -> Result<Vec<PathBuf>, StageError> {
+/// Mesh files under `dir`, sorted, so the cache key and the output order are stable, and
+/// the entries named like meshes that are not readable files (skipped with a warning).
+fn mesh_listing(dir: &Path) -> Result<Listing, StageError> {
     if !dir.is_dir() {
         return Err(StageError::msg(format!(
             "mesh folder `{}` does not exist (set `source = {{ dir = \"...\" }}` to a folder of <category>/<name>.obj|stl|ply|off files, relative to the pipeline file)",
             dir.display()
         )));
     }
-    let mut files = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let listing =
-            std::fs::read_dir(&d).map_err(|e| StageError::msg(format!("{}: {e}", d.display())))?;
-        for entry in listing {
-            let path = entry
-                .map_err(|e| StageError::msg(format!("{}: {e}", d.display())))?
-                .path();
-            if path.is_dir() {
-                stack.push(path);
-            } else if path
-                .extension()
-                .and_then(|e| e.to_str())
-                .is_some_and(|e| MESH_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
-            {
-                files.push(path);
-            }
-        }
-    }
-    files.sort();
-    if files.is_empty() {
+    let listing = files::regular_files(dir, |path| {
+        path.extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| MESH_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+    });
+    if listing.files.is_empty() {
         return Err(StageError::msg(format!(
-            "no mesh files in `{}` (expected <category>/<name>.{{{}}})",
+            "no mesh files in `{}` (expected <category>/<name>.{{{}}}){}",
             dir.display(),
-            MESH_EXTENSIONS.join(",")
+            MESH_EXTENSIONS.join(","),
+            listing
+                .skipped
+                .iter()
+                .map(|s| format!("\n  skipped {s}"))
+                .collect::<String>()
         )));
     }
-    Ok(files)
+    Ok(listing)
 }
 
 fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<MeshRow>, StageError> {
-    let files = mesh_files(dir)?;
+    let Listing {
+        files,
+        skipped: unreadable,
+    } = mesh_listing(dir)?;
+    if p.strict && !unreadable.is_empty() {
+        return Err(StageError::msg(format!(
+            "{} (strict = true)",
+            unreadable[0]
+        )));
+    }
+    for why in &unreadable {
+        ctx.warn(&format!("skipped {why}"));
+    }
     let progress = ctx.progress("meshes", files.len() as u64);
     let mut entries = Vec::new();
-    let mut skipped = 0;
+    let mut skipped = unreadable.len();
     for path in files {
         ctx.check_cancelled()?;
         progress.advance(1);
@@ -267,6 +279,28 @@ fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<MeshR
         if p.center {
             mesh.center();
         }
+        if let Some(problem) = implausible_size(&mesh) {
+            let message = format!("{}: {problem}", path.display());
+            if p.strict {
+                return Err(StageError::msg(message));
+            }
+            ctx.warn(&format!("skipped {message}"));
+            skipped += 1;
+            continue;
+        }
+        if let Some(first) = entries.iter().find(|e: &&MeshRow| e.id == id) {
+            let message = format!(
+                "{}: object id `{id}` is already taken by {}; rename one of the two files",
+                path.display(),
+                first.origin
+            );
+            if p.strict {
+                return Err(StageError::msg(message));
+            }
+            ctx.warn(&format!("skipped {message}"));
+            skipped += 1;
+            continue;
+        }
         entries.push(MeshRow {
             id,
             category,
@@ -282,6 +316,21 @@ fn from_folder(p: &ObjectsParams, dir: &Path, ctx: &Context) -> Result<Vec<MeshR
         )));
     }
     Ok(entries)
+}
+
+/// Objects are metres across; a mesh 10 km across (coordinates near 1e200 from a broken
+/// exporter, or millimetres read as metres a million times over) would give infinite
+/// volumes and empty scans downstream.
+fn implausible_size(mesh: &Mesh) -> Option<String> {
+    const LIMIT_M: f64 = 1e4;
+    let (lo, hi) = mesh.bounds()?;
+    let extent = (0..3).map(|i| hi[i] - lo[i]).fold(0.0, f64::max);
+    let far = (0..3)
+        .map(|i| lo[i].abs().max(hi[i].abs()))
+        .fold(0.0, f64::max);
+    (!(extent < LIMIT_M && far < LIMIT_M)).then(|| {
+        format!("the mesh spans {extent:.3e} m (coordinates up to {far:.3e}); objects must lie within {LIMIT_M} m (set `scale` if the file is not in metres)")
+    })
 }
 
 /// The meshes table of `entries`; [`read_meshes`] reads it back.

@@ -7,7 +7,8 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{
-    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, list_column,
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, limits,
+    list_column,
 };
 use volgrasp_geometry::camera::{arc_azimuths, arc_pose, pose_matrix};
 use volgrasp_geometry::raster::{back_project, depth_image};
@@ -82,12 +83,36 @@ impl Stage for Scans {
         if p.views == 0 {
             return Err(ParamError::new("views", "needs at least one view"));
         }
+        limits::at_most("views", p.views, 100_000, "views")?;
         if p.resolution.iter().any(|&r| r == 0 || r > 8192) {
             return Err(ParamError::new(
                 "resolution",
                 format!("{:?} is not a resolution in 1..8192", p.resolution),
             ));
         }
+        // One object's views are in memory at once: its points (three f64 per pixel at
+        // most) and, with keep_depth, its depth images.
+        let pixels = p.views as f64 * p.resolution[0] as f64 * p.resolution[1] as f64;
+        let per_pixel = 24.0 + if p.keep_depth { 4.0 } else { 0.0 };
+        limits::fits_in_memory(
+            if p.keep_depth {
+                "keep_depth"
+            } else {
+                "resolution"
+            },
+            pixels * per_pixel,
+            &format!(
+                "one object's {} views of {}×{}{}",
+                p.views,
+                p.resolution[0],
+                p.resolution[1],
+                if p.keep_depth {
+                    " with their depth images"
+                } else {
+                    ""
+                }
+            ),
+        )?;
         if !(p.fov_deg > 0.0 && p.fov_deg < 170.0) {
             return Err(ParamError::new(
                 "fov_deg",

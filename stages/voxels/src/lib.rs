@@ -371,6 +371,7 @@ impl Stage for GridChamfer {
         if p.points < 16 {
             return Err(ParamError::new("points", "needs at least 16 points"));
         }
+        volgrasp_api::limits::at_most("points", p.points, 1_000_000, "points")?;
         Ok(())
     }
 

@@ -1,0 +1,333 @@
+//! Hostile input: crafted caches, variant names that are paths, panicking stages, folders
+//! with links, FIFOs and devices, params that ask for more memory than exists, a closed
+//! pipe. Each gets an error or a result, never a panic, a hang or a file touched outside
+//! the cache.
+
+mod common;
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use common::{Project, SMALL};
+use volgrasp::api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError};
+use volgrasp::cache::Cache;
+use volgrasp::pipeline::PipelineFile;
+use volgrasp::progress::Reporter;
+use volgrasp::{Registry, run};
+
+fn check_fails_with(pipeline: &str, needle: &str) {
+    let p = Project::new();
+    p.write("p.toml", pipeline);
+    let r = p.run(&["check", "p.toml"]);
+    assert_ne!(r.code, 0, "expected an error for:\n{pipeline}");
+    assert!(
+        r.stderr.contains(needle),
+        "{needle:?} not in:\n{}",
+        r.stderr
+    );
+}
+
+#[test]
+fn variant_names_that_are_paths_are_refused() {
+    for name in ["/tmp/owned", "../../x", "a.b", "base"] {
+        check_fails_with(
+            &format!("{SMALL}\n[variant.\"{name}\"]\n\"scans.views\" = 4\n"),
+            "variant",
+        );
+    }
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    let r = p.run(&["run", "p.toml", "--variant", "../../x"]);
+    assert_ne!(r.code, 0);
+    assert!(!p.path("x.json").exists() && !p.dir.path().join("../x.json").exists());
+}
+
+#[test]
+fn sections_of_the_wrong_type_and_odd_values_get_clear_messages() {
+    let without_variants = SMALL.split("[variant.").next().unwrap();
+    check_fails_with(
+        &format!("variant = 3\n{without_variants}"),
+        "`variant` must be a table, not an integer",
+    );
+    check_fails_with(
+        "pipeline = \"x\"\n",
+        "`pipeline` must be a table, not a string",
+    );
+    check_fails_with(
+        &SMALL.replace("seed = 3", "seed = -1"),
+        "seed must be a non-negative integer, not -1",
+    );
+    check_fails_with(
+        &SMALL.replace("views = 2", "views = 2\nfov_deg = nan"),
+        "is NaN; params must be finite numbers",
+    );
+}
+
+#[test]
+fn params_that_would_exhaust_memory_are_refused_by_check() {
+    for (from, to, needle) in [
+        ("views = 2", "views = 1000000000000", "views"),
+        ("segments = 12", "segments = 1000000000", "segments"),
+        (
+            "per_category = 1",
+            "per_category = 1000000000",
+            "per_category",
+        ),
+        (
+            "resolution = [48, 48]",
+            "resolution = [8192, 8192]\nviews = 64",
+            "GiB",
+        ),
+    ] {
+        let text = SMALL.replace(from, to);
+        let text = if to.contains("views = 64") {
+            text.replace("views = 2\n", "")
+        } else {
+            text
+        };
+        check_fails_with(&text, needle);
+    }
+}
+
+/// The artifact and manifest files under `cache`.
+fn files_in(dir: &Path) -> Vec<std::path::PathBuf> {
+    walkdir::WalkDir::new(dir)
+        .into_iter()
+        .flatten()
+        .filter(|e| e.file_type().is_file())
+        .map(|e| e.into_path())
+        .collect()
+}
+
+#[test]
+fn a_manifest_naming_a_file_outside_the_cache_never_deletes_it() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let victim = p.write("victim.arrow", "precious");
+    let victim_hash = victim.with_extension("");
+    // Point the `objects` manifest's output at the victim, at the victim's size.
+    let manifests: Vec<_> = files_in(&p.path("cache/stages"));
+    let mut crafted = 0;
+    for path in manifests {
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        if m["kind"] == "objects" {
+            m["outputs"]["meshes"]["hash"] = victim_hash.display().to_string().into();
+            m["outputs"]["meshes"]["bytes"] = 8.into();
+            std::fs::write(&path, serde_json::to_string(&m).unwrap()).unwrap();
+            crafted += 1;
+        }
+    }
+    assert_eq!(crafted, 1);
+    let r = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+    let relative = p.run(&["verify"]);
+    assert_eq!(relative.code, 0, "{}", relative.stdout);
+}
+
+#[test]
+fn gc_never_follows_links_nor_cleans_a_folder_that_is_not_a_cache() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let outside = p.write("outside/keep.arrow", "keep");
+    std::os::unix::fs::symlink(p.path("outside"), p.path("cache/artifacts/zz")).unwrap();
+    std::os::unix::fs::symlink(p.path("outside"), p.path("cache/stages/zz")).unwrap();
+    let gc = p.run(&["gc"]);
+    assert_eq!(gc.code, 0, "{}", gc.stderr);
+    assert!(outside.exists(), "gc deleted a file outside the cache");
+
+    // A folder that is not a cache: refused, nothing removed.
+    let tmp = p.write("notacache/tmp/work.txt", "work");
+    let stages = p.write("notacache/stages/notes.json", "{}");
+    for command in [&["gc"][..], &["verify"], &["verify", "--repair"]] {
+        let mut args = vec!["--cache", "notacache"];
+        args.extend(command);
+        let r = p.run(&args);
+        assert_ne!(r.code, 0);
+        assert!(r.stderr.contains("not a volgrasp cache"), "{}", r.stderr);
+    }
+    let run = p.run(&["--cache", "notacache", "run", "p.toml"]);
+    assert_ne!(run.code, 0);
+    assert!(tmp.exists() && stages.exists());
+}
+
+#[test]
+fn stray_and_crafted_cache_files_are_reported_not_panicked_on() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    p.write("cache/artifacts/x.arrow", "x");
+    p.write("cache/stages/x.json", "{}");
+    let mut m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&files_in(&p.path("cache/stages"))[0]).unwrap(),
+    )
+    .unwrap();
+    m["key"] = "ab".repeat(32).into();
+    m["outputs"] = serde_json::json!({ "meshes": { "hash": "abc", "bytes": 1, "rows": 1 } });
+    p.write(
+        &format!("cache/stages/ab/{}.json", "ab".repeat(32)),
+        &m.to_string(),
+    );
+    let verify = p.run(&["verify"]);
+    assert_ne!(verify.code, 0);
+    assert!(
+        verify.stdout.contains("x.arrow: not a cache file"),
+        "{}",
+        verify.stdout
+    );
+    let gc = p.run(&["gc"]);
+    assert_eq!(gc.code, 0, "{}", gc.stderr);
+    assert_eq!(p.run(&["verify"]).code, 0);
+
+    // A run record whose key is not a hash: gc refuses rather than guess.
+    p.write(
+        "cache/runs/small/base.json",
+        r#"{"pipeline":"small","variant":"base","file":"p.toml","stages":[["objects","../../x"]]}"#,
+    );
+    let gc = p.run(&["gc"]);
+    assert_ne!(gc.code, 0);
+    assert!(gc.stderr.contains("which is not a key"), "{}", gc.stderr);
+}
+
+#[test]
+fn a_same_size_bit_flip_is_healed_by_verify_repair() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let artifact = files_in(&p.path("cache/artifacts"))
+        .into_iter()
+        .max_by_key(|f| std::fs::metadata(f).unwrap().len())
+        .unwrap();
+    let mut bytes = std::fs::read(&artifact).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x40;
+    std::fs::write(&artifact, bytes).unwrap();
+    assert_ne!(p.run(&["verify"]).code, 0);
+    let repair = p.run(&["verify", "--repair"]);
+    assert_eq!(repair.code, 0, "{}", repair.stdout);
+    assert!(repair.stdout.contains("removed"), "{}", repair.stdout);
+    let rerun = p.run(&["run", "p.toml", "--json"]);
+    assert!(rerun.states().iter().any(|(_, s)| s == "executed"));
+    assert_eq!(p.run(&["verify"]).code, 0);
+}
+
+#[test]
+fn a_failed_run_records_what_it_finished_so_gc_keeps_it() {
+    let p = Project::new();
+    p.write(
+        "p.toml",
+        &(SMALL.to_string()
+            + "\n[stage.boom]\nkind = \"objects\"\nsource = { dir = \"missing\" }\n"),
+    );
+    let r = p.run(&["run", "p.toml", "--jobs", "1"]);
+    assert_ne!(r.code, 0);
+    let before = files_in(&p.path("cache/artifacts")).len();
+    assert!(before > 0);
+    assert_eq!(p.run(&["gc"]).code, 0);
+    assert_eq!(files_in(&p.path("cache/artifacts")).len(), before);
+}
+
+#[test]
+fn a_closed_pipe_ends_the_output_quietly() {
+    let p = Project::new();
+    let mut child = p
+        .command(&["kinds"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+}
+
+#[test]
+fn mesh_folders_with_link_loops_fifos_devices_and_twins_import_once() {
+    let p = Project::new();
+    p.write(
+        "p.toml",
+        "[stage.objects]\nkind = \"objects\"\nsource = { dir = \"meshes\" }\n",
+    );
+    let tetrahedron = |s: &str| {
+        format!("v 0 0 0\nv {s} 0 0\nv 0 {s} 0\nv 0 0 {s}\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    };
+    let cube = tetrahedron("0.05");
+    p.write("meshes/boxes/cube.obj", &cube);
+    p.write(
+        "meshes/boxes/cube.off",
+        "OFF\n3 1 0\n0 0 0\n0.05 0 0\n0 0.05 0\n3 0 1 2\n",
+    );
+    std::os::unix::fs::symlink(".", p.path("meshes/a")).unwrap();
+    std::os::unix::fs::symlink(".", p.path("meshes/b")).unwrap();
+    std::os::unix::fs::symlink("..", p.path("meshes/boxes/self")).unwrap();
+    std::os::unix::fs::symlink("/dev/zero", p.path("meshes/boxes/zero.obj")).unwrap();
+    let fifo = p.path("meshes/boxes/x.obj");
+    let _ = std::process::Command::new("mkfifo").arg(&fifo).status();
+    p.write("meshes/huge/big.ply", "ply\nformat ascii 1.0\nelement vertex 99999999999999999999999\nproperty float x\nend_header\n");
+    p.write("meshes/huge/far.obj", &tetrahedron("1e200"));
+    let status = p.run(&["status", "p.toml"]);
+    assert_eq!(status.code, 0, "{}", status.stderr);
+    let r = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    for needle in [
+        "zero.obj",
+        "already taken by",
+        "big.ply",
+        "far.obj",
+        "a link back",
+    ] {
+        assert!(r.stderr.contains(needle), "{needle} not in:\n{}", r.stderr);
+    }
+    let show = p.run(&["show", "p.toml", "objects", "--format", "json"]);
+    let rows: serde_json::Value = serde_json::from_str(&show.stdout).unwrap();
+    assert_eq!(rows.as_array().unwrap().len(), 1, "{rows}");
+}
+
+/// A stage kind that panics, for the scheduler's sake.
+struct Panics;
+
+impl Stage for Panics {
+    type Params = serde_json::Map<String, serde_json::Value>;
+    const KIND: &'static str = "test.panics";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Panics.";
+    const INPUTS: &'static [Slot] = &[];
+    const OUTPUTS: &'static [Slot] = &[Slot::new("out", "nothing")];
+
+    fn validate(&self, _: &Self::Params) -> Result<(), ParamError> {
+        Ok(())
+    }
+
+    fn run(&self, _: &Self::Params, _: &Inputs, _: &Context) -> Result<Outputs, StageError> {
+        let empty: Vec<f64> = Vec::new();
+        panic!("index out of bounds: {}", empty.len());
+    }
+}
+
+#[test]
+fn a_panicking_stage_fails_alone_and_releases_its_lock() {
+    let p = Project::new();
+    let path = p.write(
+        "p.toml",
+        "[stage.boom]\nkind = \"test.panics\"\n[stage.objects]\nkind = \"objects\"\nper_category = 1\nsegments = 8\n",
+    );
+    let registry = Registry::builtin().with(Panics);
+    let file = PipelineFile::load(&path).unwrap();
+    let plan = file.plan(&registry, None).unwrap();
+    let cache = Cache::open(&p.path("cache")).unwrap();
+    let cancel = AtomicBool::new(false);
+    for _ in 0..2 {
+        // Twice: a lock left held would make the second run wait forever.
+        let err = run::run(&plan, &cache, 2, &Reporter::new(), &cancel).unwrap_err();
+        let message = err.to_string();
+        assert!(
+            message.contains("stage `boom` failed") && message.contains("panicked"),
+            "{message}"
+        );
+    }
+}
