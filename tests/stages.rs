@@ -332,3 +332,123 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
         e.stderr
     );
 }
+
+/// Retrieval from the true volume and from a space-carving reconstruction (one view count
+/// chosen from the reconstructions table), then grasp trials of both and the random floor.
+const GRASPING: &str = r#"
+[stage.split]
+kind = "split"
+in = { objects = "kb.queries" }
+test_fraction = 1.0
+unseen = []
+
+[stage.carving]
+kind = "space_carving"
+in = { scans = "scans", voxels = "voxels", split = "split" }
+views = [2, 4]
+subset = ["test"]
+
+[stage.retrieve_truth]
+kind = "retrieve"
+in = { queries = "voxels", kb = "kb", grasps = "kb.grasps" }
+points = 512
+icp_iterations = 5
+top_k = 1
+
+[stage.retrieve_carving]
+kind = "retrieve"
+in = { queries = "carving", kb = "kb", grasps = "kb.grasps" }
+points = 512
+icp_iterations = 5
+top_k = 1
+views = 4
+
+[stage.grasp]
+kind = "grasp.eval"
+in = { objects = "kb.queries", parts = "kb.parts", matches = ["retrieve_truth", "retrieve_carving"] }
+methods = ["ground_truth", "space_carving"]
+trials = 2
+tasks = ["lift", "wrap_grasp"]
+"#;
+
+#[test]
+fn retrieved_grasps_are_tried_and_scored_with_intervals_reproducibly() {
+    let p = Project::new();
+    p.write("p.toml", &format!("{PIPELINE}{GRASPING}"));
+    let r = p.run(&["run", "p.toml", "--json", "--jobs", "1"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let show = p.run(&["show", "p.toml", "grasp", "--format", "json"]);
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&show.stdout).unwrap();
+    let methods: std::collections::BTreeSet<&str> =
+        rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert_eq!(
+        methods,
+        ["ground_truth", "random", "space_carving"]
+            .into_iter()
+            .collect()
+    );
+    for row in &rows {
+        let (rate, lo, hi) = (
+            row["rate"].as_f64().unwrap(),
+            row["ci_low"].as_f64().unwrap(),
+            row["ci_high"].as_f64().unwrap(),
+        );
+        assert!(lo <= rate && rate <= hi && hi - lo > 0.0, "{row}");
+    }
+    // Every method is tried on the same objects, the same number of times.
+    let all: Vec<u64> = rows
+        .iter()
+        .filter(|r| r["task"] == "all")
+        .map(|r| r["trials"].as_u64().unwrap())
+        .collect();
+    assert!(
+        all.len() == 3 && all.iter().all(|&n| n == all[0] && n > 0),
+        "{rows:?}"
+    );
+
+    // The same seed gives the same trial bytes with more jobs and in another cache.
+    let trials = |cache: &str| {
+        let show = p.run(&[
+            "--cache", cache, "show", "p.toml", "grasp", "--output", "trials",
+        ]);
+        show.stdout
+            .lines()
+            .next()
+            .and_then(|l| l.rsplit(' ').next())
+            .map(|f| std::fs::read(p.dir.path().join(f)).unwrap())
+            .unwrap()
+    };
+    let again = p.run(&["--cache", "other", "run", "p.toml", "--jobs", "3"]);
+    assert_eq!(again.code, 0, "{}", again.stderr);
+    assert_eq!(trials("cache"), trials("other"));
+
+    // A reconstructions table must be narrowed to one view count.
+    p.write(
+        "bad.toml",
+        &format!("{PIPELINE}{GRASPING}").replace("top_k = 1\nviews = 4\n", "top_k = 1\n"),
+    );
+    let bad = p.run(&["run", "bad.toml"]);
+    assert_ne!(bad.code, 0);
+    assert!(
+        bad.stderr.contains("several values of `views` (2, 4)")
+            && bad.stderr.contains("retrieve_carving"),
+        "{}",
+        bad.stderr
+    );
+    // One method name per matches table.
+    p.write(
+        "bad.toml",
+        &format!("{PIPELINE}{GRASPING}").replace(
+            "methods = [\"ground_truth\", \"space_carving\"]",
+            "methods = [\"ground_truth\"]",
+        ),
+    );
+    let bad = p.run(&["run", "bad.toml"]);
+    assert_ne!(bad.code, 0);
+    assert!(
+        bad.stderr
+            .contains("names 1 methods but `matches` has 2 tables"),
+        "{}",
+        bad.stderr
+    );
+}

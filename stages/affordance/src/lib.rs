@@ -82,6 +82,15 @@ struct KbObject {
     interactions: Vec<Interaction>,
 }
 
+/// Area-uniform samples of each labelled part of `o`.
+fn part_samples(o: &KbObject, n: usize, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<(u8, Vec<Vec3>)> {
+    o.interactions[0]
+        .parts()
+        .into_iter()
+        .map(|(label, mesh)| (label, sample_surface(&mesh, n, rng)))
+        .collect()
+}
+
 fn palm_pose(i: &Interaction) -> Isometry3<f64> {
     let [w, x, y, z] = i.palm_rotation;
     let rotation = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
@@ -91,7 +100,8 @@ fn palm_pose(i: &Interaction) -> Isometry3<f64> {
 impl Stage for Kb {
     type Params = KbParams;
     const KIND: &'static str = "kb";
-    const VERSION: u32 = 2;
+    // 3: `parts` covers the held-out queries too.
+    const VERSION: u32 = 3;
     const DOC: &'static str = "The AffordPose knowledge base: interactions read from the published layout (the built-in household set is written in that format and read back by the same loader), regrouped into the tasks handle_grasp, wrap_grasp, lift and press, with area-uniform surface samples per object and part.";
     const INPUTS: &'static [Slot] = &[];
     const OUTPUTS: &'static [Slot] = &[
@@ -105,7 +115,7 @@ impl Stage for Kb {
         ),
         Slot::new(
             "parts",
-            "object_id, label, affordance, points: each labelled part's surface samples",
+            "object_id, label, affordance, points: each labelled part's surface samples, for every object including the held-out queries",
         ),
         Slot::new(
             "queries",
@@ -210,11 +220,7 @@ impl Stage for Kb {
             .map(|o| {
                 let mut rng = ctx.rng(&[o.id.as_bytes()]);
                 let cloud = sample_surface(&o.mesh, p.points, &mut rng);
-                let parts = o.interactions[0]
-                    .parts()
-                    .into_iter()
-                    .map(|(label, mesh)| (label, sample_surface(&mesh, p.points / 4, &mut rng)))
-                    .collect();
+                let parts = part_samples(o, p.points / 4, &mut rng);
                 // A dense sample finds where the hand touches the object.
                 let dense = Indexed::new(sample_surface(&o.mesh, 20_000, &mut rng));
                 progress.advance(1);
@@ -297,10 +303,17 @@ impl Stage for Kb {
             .column("contacts", list_column::<Float64Type>(&g.7))
             .build()?;
 
+        // The held-out objects' parts too: a grasp trial on a query needs the part its task
+        // must touch.
+        let query_parts: Vec<Vec<(u8, Vec<Vec3>)>> = queries
+            .iter()
+            .map(|o| part_samples(o, p.points / 4, &mut ctx.rng(&[b"parts", o.id.as_bytes()])))
+            .collect();
         let part_rows: Vec<(&str, u8, &Vec<Vec3>)> = indexed
             .iter()
-            .zip(&sampled)
-            .flat_map(|(o, s)| s.1.iter().map(move |(l, c)| (o.id.as_str(), *l, c)))
+            .zip(sampled.iter().map(|s| &s.1))
+            .chain(queries.iter().zip(&query_parts))
+            .flat_map(|(o, parts)| parts.iter().map(move |(l, c)| (o.id.as_str(), *l, c)))
             .collect();
         let parts = TableBuilder::new()
             .column(
@@ -393,6 +406,12 @@ pub struct RetrieveParams {
     pub icp_iterations: usize,
     /// `"metric"` (default) or `"normalized"`.
     pub scale: Scale,
+    /// With a reconstructions table as queries: the method whose grids to retrieve with
+    /// (required when the table holds several).
+    pub method: Option<String>,
+    /// With a reconstructions table as queries: the number of views whose grids to
+    /// retrieve with (required when the table holds several).
+    pub views: Option<u32>,
 }
 
 impl Default for RetrieveParams {
@@ -404,6 +423,8 @@ impl Default for RetrieveParams {
             alignment: Alignment::PcaIcp,
             icp_iterations: 10,
             scale: Scale::Metric,
+            method: None,
+            views: None,
         }
     }
 }
@@ -419,8 +440,69 @@ struct Query {
 
 /// One query per object of `table` (a `voxels` or `partials` output, or a
 /// reconstruction): the union of its rows, so several partial views form one query.
-fn queries(table: &RecordBatch, points: usize, ctx: &Context) -> Result<Vec<Query>, StageError> {
-    Ok(volgrasp_voxels::grids_by_object(table)?
+/// The rows of a reconstructions table that `method` and `views` select. A table of
+/// several methods or view counts needs the choice: uniting them would mix methods.
+fn selected_rows(table: &RecordBatch, p: &RetrieveParams) -> Result<Vec<bool>, StageError> {
+    let mut keep = vec![true; table.num_rows()];
+    let choices: [(&str, Option<String>); 2] = [
+        ("method", p.method.clone()),
+        ("views", p.views.map(|v| v.to_string())),
+    ];
+    for (name, chosen) in choices {
+        let Some(column) = table.column_by_name(name) else {
+            if let Some(chosen) = chosen {
+                return Err(StageError::msg(format!(
+                    "`{name} = {chosen}` selects among a reconstructions table's rows, but the queries table has no `{name}` column"
+                )));
+            }
+            continue;
+        };
+        let values: Vec<String> = if let Some(a) = column.as_any().downcast_ref::<StringArray>() {
+            a.iter()
+                .map(|v| v.unwrap_or_default().to_string())
+                .collect()
+        } else if let Some(a) = column.as_any().downcast_ref::<UInt32Array>() {
+            a.iter()
+                .map(|v| v.unwrap_or_default().to_string())
+                .collect()
+        } else {
+            return Err(StageError::msg(format!(
+                "the queries' `{name}` column is neither text nor a count"
+            )));
+        };
+        let distinct: std::collections::BTreeSet<&str> =
+            values.iter().map(|v| v.as_str()).collect();
+        let listed = distinct.iter().copied().collect::<Vec<_>>().join(", ");
+        match chosen {
+            Some(chosen) if !distinct.contains(chosen.as_str()) => {
+                return Err(StageError::msg(format!(
+                    "`{name} = {chosen}` matches no query row (the queries hold {name} {listed})"
+                )));
+            }
+            Some(chosen) => {
+                for (k, v) in keep.iter_mut().zip(&values) {
+                    *k &= *v == chosen;
+                }
+            }
+            None if distinct.len() > 1 => {
+                return Err(StageError::msg(format!(
+                    "the queries hold several values of `{name}` ({listed}); choose one with `{name} = ...` (their grids would otherwise be united into one)"
+                )));
+            }
+            None => {}
+        }
+    }
+    Ok(keep)
+}
+
+fn queries(
+    table: &RecordBatch,
+    p: &RetrieveParams,
+    ctx: &Context,
+) -> Result<Vec<Query>, StageError> {
+    let points = p.points;
+    let keep = selected_rows(table, p)?;
+    Ok(volgrasp_voxels::grids_by_object_where(table, |r| keep[r])?
         .into_iter()
         .filter_map(|(id, (category, spec, grid))| {
             let cloud = sample_grid_surface(&grid, &spec, points, &mut ctx.rng(&[id.as_bytes()]));
@@ -469,12 +551,13 @@ impl Stage for Retrieve {
     const KIND: &'static str = "retrieve";
     // 2: Chamfer sums add the nearest distances in tree order; ICP runs on patches of
     // points in tree order.
-    const VERSION: u32 = 2;
+    // 3: a reconstructions table is filtered by `method` and `views`, never united across them.
+    const VERSION: u32 = 3;
     const DOC: &'static str = "For each query object (any voxel grids: ground truth, partial views, reconstructions) and task, the Chamfer distance of eq. 6 (sums of squared nearest-neighbour distances both ways) to every knowledge-base object offering that task, after rigid alignment; the top-k with the grasp carried into the query's frame. Queries whose category is a knowledge-base class also give retrieval accuracy.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
             "queries",
-            "a grids table (`voxels`, `partials`, or a reconstruction); rows of one object are united",
+            "a grids table (`voxels`, `partials`, or a reconstruction); rows of one object are united (of a reconstructions table, those of the chosen `method` and `views`)",
         ),
         Slot::new("kb", "the `objects` output of a `kb` stage"),
         Slot::new("grasps", "the `grasps` output of the same `kb` stage"),
@@ -518,7 +601,7 @@ impl Stage for Retrieve {
         inputs: &Inputs,
         ctx: &Context,
     ) -> Result<Outputs, StageError> {
-        let queries = queries(inputs.get("queries")?, p.points, ctx)?;
+        let queries = queries(inputs.get("queries")?, p, ctx)?;
         let kb = inputs.get("kb")?;
         let kb_ids = column::<StringArray>(kb, "object_id")?;
         let kb_classes = column::<StringArray>(kb, "class")?;

@@ -39,7 +39,7 @@ use volgrasp_geometry::Mesh;
 use crate::hand::{Hand, HandParams, HandPart, JOINT_LIMITS, Joints, clamp_to_limits};
 
 /// The four tasks of the paper, as the knowledge base groups AffordPose's affordances.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Task {
     Lift,
@@ -289,21 +289,37 @@ impl SimObject {
                 "its mesh encloses no volume ({volume:.2e} m³): it is flat or open"
             )));
         }
-        if part.iter().flatten().any(|c| !c.is_finite()) {
-            return Err(fail("its labelled part has non-finite points".into()));
-        }
         let vertices: Vec<Vector> = mesh
             .vertices
             .iter()
             .map(|v| Vector::new(v[0] as Real, v[1] as Real, v[2] as Real))
             .collect();
         let shape = SharedShape::convex_decomposition(&vertices, &mesh.triangles);
-        Ok(SimObject {
+        SimObject {
             id: id.to_string(),
             shape,
             mass_kg: volume * density_kg_m3,
             floor_z: lo[2],
             centre: [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0],
+            part: Vec::new(),
+        }
+        .with_part(part)
+    }
+
+    /// The same object with another labelled part (the decomposition is shared).
+    pub fn with_part(&self, part: Vec<[f64; 3]>) -> Result<SimObject, String> {
+        if part.iter().flatten().any(|c| !c.is_finite()) {
+            return Err(format!(
+                "object `{}`: its labelled part has non-finite points",
+                self.id
+            ));
+        }
+        Ok(SimObject {
+            id: self.id.clone(),
+            shape: self.shape.clone(),
+            mass_kg: self.mass_kg,
+            floor_z: self.floor_z,
+            centre: self.centre,
             part,
         })
     }

@@ -314,12 +314,20 @@ impl Stage for Partials {
 pub fn grids_by_object(
     table: &RecordBatch,
 ) -> Result<std::collections::BTreeMap<String, (String, GridSpec, VoxelGrid)>, StageError> {
+    grids_by_object_where(table, |_| true)
+}
+
+/// [`grids_by_object`] over the rows `keep` accepts.
+pub fn grids_by_object_where(
+    table: &RecordBatch,
+    keep: impl Fn(usize) -> bool,
+) -> Result<std::collections::BTreeMap<String, (String, GridSpec, VoxelGrid)>, StageError> {
     let ids = column::<StringArray>(table, "object_id")?;
     let categories = column::<StringArray>(table, "category")?;
     let specs = grid_specs(table)?;
     let mut out: std::collections::BTreeMap<String, (String, GridSpec, VoxelGrid)> =
         std::collections::BTreeMap::new();
-    for row in 0..table.num_rows() {
+    for row in (0..table.num_rows()).filter(|&r| keep(r)) {
         let grid = read_grid(table, row)?;
         match out.get_mut(ids.value(row)) {
             Some((_, _, union)) => union.union_with(&grid),
