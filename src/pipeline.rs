@@ -600,8 +600,10 @@ impl PipelineFile {
             };
 
             let slots: Vec<&str> = kind.inputs().iter().map(|s| s.name).collect();
-            for slot in &slots {
-                if !decl.inputs.iter().any(|i| i.slot == *slot) {
+            // A slot that takes a list may take an empty one, or be left out.
+            let required = kind.inputs().iter().filter(|s| !s.many).map(|s| s.name);
+            for slot in required {
+                if !decl.inputs.iter().any(|i| i.slot == slot) {
                     errors.push(
                         self.diag(
                             decl.name_span.clone(),

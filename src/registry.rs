@@ -32,6 +32,7 @@ impl Registry {
             .with(volgrasp_rgan::Reconstruct)
             .with(volgrasp_affordance::Kb)
             .with(volgrasp_affordance::Retrieve)
+            .with(volgrasp_grasp::GraspTrain)
             .with(volgrasp_grasp::GraspEval)
     }
 

@@ -363,10 +363,19 @@ icp_iterations = 5
 top_k = 1
 views = 4
 
+[stage.refine]
+kind = "grasp.train"
+in = { objects = "kb.queries", parts = "kb.parts", matches = "retrieve_carving", split = "split" }
+subset = ["test"]
+tasks = ["lift"]
+episodes = 16
+ppo = { envs = 4, steps_per_env = 2, minibatch = 4, epochs = 1, hidden = 8 }
+
 [stage.grasp]
 kind = "grasp.eval"
-in = { objects = "kb.queries", parts = "kb.parts", matches = ["retrieve_truth", "retrieve_carving"] }
+in = { objects = "kb.queries", parts = "kb.parts", matches = ["retrieve_truth", "retrieve_carving"], policies = ["refine"] }
 methods = ["ground_truth", "space_carving"]
+refine = "space_carving"
 trials = 2
 tasks = ["lift", "wrap_grasp"]
 "#;
@@ -383,10 +392,27 @@ fn retrieved_grasps_are_tried_and_scored_with_intervals_reproducibly() {
         rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
     assert_eq!(
         methods,
-        ["ground_truth", "random", "space_carving"]
-            .into_iter()
-            .collect()
+        [
+            "ground_truth",
+            "random",
+            "space_carving",
+            "space_carving+ppo"
+        ]
+        .into_iter()
+        .collect()
     );
+    // The policy refines lift grasps only: it was trained for lift alone.
+    let refined: Vec<&str> = rows
+        .iter()
+        .filter(|r| r["method"] == "space_carving+ppo")
+        .map(|r| r["task"].as_str().unwrap())
+        .collect();
+    assert_eq!(refined, ["lift", "all"]);
+    let log = p.run(&[
+        "show", "p.toml", "refine", "--output", "log", "--format", "json",
+    ]);
+    let log: Vec<serde_json::Value> = serde_json::from_str(&log.stdout).unwrap();
+    assert_eq!(log.len(), 2, "16 episodes in updates of 8: {log:?}");
     for row in &rows {
         let (rate, lo, hi) = (
             row["rate"].as_f64().unwrap(),
@@ -398,7 +424,7 @@ fn retrieved_grasps_are_tried_and_scored_with_intervals_reproducibly() {
     // Every method is tried on the same objects, the same number of times.
     let all: Vec<u64> = rows
         .iter()
-        .filter(|r| r["task"] == "all")
+        .filter(|r| r["task"] == "all" && r["method"] != "space_carving+ppo")
         .map(|r| r["trials"].as_u64().unwrap())
         .collect();
     assert!(
@@ -421,6 +447,13 @@ fn retrieved_grasps_are_tried_and_scored_with_intervals_reproducibly() {
     let again = p.run(&["--cache", "other", "run", "p.toml", "--jobs", "3"]);
     assert_eq!(again.code, 0, "{}", again.stderr);
     assert_eq!(trials("cache"), trials("other"));
+    let policies = |cache: &str| {
+        p.run(&[
+            "--cache", cache, "show", "p.toml", "refine", "--format", "csv",
+        ])
+        .stdout
+    };
+    assert_eq!(policies("cache"), policies("other"));
 
     // A reconstructions table must be narrowed to one view count.
     p.write(
@@ -438,10 +471,12 @@ fn retrieved_grasps_are_tried_and_scored_with_intervals_reproducibly() {
     // One method name per matches table.
     p.write(
         "bad.toml",
-        &format!("{PIPELINE}{GRASPING}").replace(
-            "methods = [\"ground_truth\", \"space_carving\"]",
-            "methods = [\"ground_truth\"]",
-        ),
+        &format!("{PIPELINE}{GRASPING}")
+            .replace(
+                "methods = [\"ground_truth\", \"space_carving\"]",
+                "methods = [\"ground_truth\"]",
+            )
+            .replace("refine = \"space_carving\"\n", ""),
     );
     let bad = p.run(&["run", "bad.toml"]);
     assert_ne!(bad.code, 0);

@@ -12,7 +12,7 @@
 use std::collections::BTreeMap;
 
 use arrow_array::types::Float64Type;
-use arrow_array::{BooleanArray, Float64Array, ListArray, StringArray, UInt32Array};
+use arrow_array::{BooleanArray, Float64Array, ListArray, RecordBatch, StringArray, UInt32Array};
 use rand::RngExt;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -21,6 +21,7 @@ use volgrasp_api::{
     list_values,
 };
 
+use crate::refine::Policies;
 use crate::transfer::{from_knowledge_base, random_near};
 use crate::trial::{Grasp, Outcome, SimObject, Task, TrialParams, trial};
 
@@ -34,8 +35,13 @@ pub struct EvalParams {
     pub trials: usize,
     /// Tasks to score (default all four).
     pub tasks: Vec<Task>,
+    /// With a `split`: the splits whose objects are scored (default ["test"]).
+    pub subset: Vec<String>,
     /// Add the random floor (default true).
     pub random: bool,
+    /// With `policies`: the method whose grasps the policies refine (default the first);
+    /// the refined grasps are scored as method `<method>+ppo`.
+    pub refine: Option<String>,
     /// Half-width of the random grasp's region in metres (default 0.03, the paper's ±3 cm).
     pub random_region_m: f64,
     /// The simulation and the tests (see the README's grasp trial section).
@@ -48,7 +54,9 @@ impl Default for EvalParams {
             methods: Vec::new(),
             trials: 100,
             tasks: Task::ALL.to_vec(),
+            subset: vec!["test".into()],
             random: true,
+            refine: None,
             random_region_m: 0.03,
             trial: TrialParams::default(),
         }
@@ -58,10 +66,10 @@ impl Default for EvalParams {
 pub struct GraspEval;
 
 /// One (object, task, method) to try, with its grasp.
-struct Job<'a> {
+struct Job {
     object: usize,
     task: Task,
-    method: &'a str,
+    method: String,
     grasp: Grasp,
 }
 
@@ -77,7 +85,7 @@ pub fn wilson(successes: usize, n: usize) -> (f64, f64) {
 }
 
 /// The labelled parts of each object: object id → [(task, points)].
-fn parts_by_object(
+pub(crate) fn parts_by_object(
     table: &arrow_array::RecordBatch,
 ) -> Result<BTreeMap<String, Vec<(Task, Vec<[f64; 3]>)>>, StageError> {
     let ids = column::<StringArray>(table, "object_id")?;
@@ -101,8 +109,47 @@ fn parts_by_object(
     Ok(out)
 }
 
+/// The table of an optional input (a list slot given zero or one table).
+fn optional<'a>(inputs: &'a Inputs, slot: &str) -> Result<Option<&'a RecordBatch>, StageError> {
+    match inputs.get_all(slot) {
+        [] => Ok(None),
+        [table] => Ok(Some(table)),
+        more => Err(StageError::msg(format!(
+            "`{slot}` takes at most one table, not {}",
+            more.len()
+        ))),
+    }
+}
+
+/// The part a trial of `task` must touch on object `id`: none for lift (any grip lifts),
+/// and `None` when the object has no part labelled for the task (it does not afford it).
+pub(crate) fn task_part(
+    parts: &BTreeMap<String, Vec<(Task, Vec<[f64; 3]>)>>,
+    id: &str,
+    task: Task,
+) -> Option<Vec<[f64; 3]>> {
+    if task == Task::Lift {
+        return Some(Vec::new());
+    }
+    let (_, points) = parts.get(id)?.iter().find(|(t, _)| *t == task)?;
+    Some(points.clone())
+}
+
+/// The objects of a `split` table whose split is one of `subset`.
+pub(crate) fn objects_in(
+    split: &arrow_array::RecordBatch,
+    subset: &[String],
+) -> Result<std::collections::BTreeSet<String>, StageError> {
+    let ids = column::<StringArray>(split, "object_id")?;
+    let names = column::<StringArray>(split, "split")?;
+    Ok((0..split.num_rows())
+        .filter(|&r| subset.iter().any(|s| s == names.value(r)))
+        .map(|r| ids.value(r).to_string())
+        .collect())
+}
+
 /// The rank-1 grasp of each (object, task) in a `matches` table.
-fn best_matches(
+pub(crate) fn best_matches(
     table: &arrow_array::RecordBatch,
 ) -> Result<BTreeMap<(String, Task), Grasp>, StageError> {
     let ids = column::<StringArray>(table, "query_id")?;
@@ -146,6 +193,14 @@ impl Stage for GraspEval {
             "matches",
             "one `retrieve` output per method, in the order of `methods`",
         ),
+        Slot::many(
+            "split",
+            "at most one `split` table: only objects in `subset` are scored (all without one)",
+        ),
+        Slot::many(
+            "policies",
+            "at most one `grasp.train` output, whose policies refine the grasps of method `refine`",
+        ),
     ];
     const OUTPUTS: &'static [Slot] = &[
         Slot::new(
@@ -188,6 +243,14 @@ impl Stage for GraspEval {
                 format!("{} is not a distance in [0, 1] m", p.random_region_m),
             ));
         }
+        if let Some(r) = &p.refine
+            && !p.methods.contains(r)
+        {
+            return Err(ParamError::new(
+                "refine",
+                format!("`{r}` is not one of `methods` ({})", p.methods.join(", ")),
+            ));
+        }
         p.trial.check().map_err(|e| ParamError::new("trial", e))
     }
 
@@ -200,7 +263,15 @@ impl Stage for GraspEval {
                 matches.len()
             )));
         }
-        let meshes = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
+        let policies = optional(inputs, "policies")?
+            .map(Policies::read)
+            .transpose()?;
+        let refined_method = p.refine.clone().unwrap_or_else(|| p.methods[0].clone());
+        let mut meshes = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
+        if let Some(split) = optional(inputs, "split")? {
+            let scored = objects_in(split, &p.subset)?;
+            meshes.retain(|(id, ..)| scored.contains(id));
+        }
         let parts = parts_by_object(inputs.get("parts")?)?;
         let best: Vec<BTreeMap<(String, Task), Grasp>> =
             matches.iter().map(best_matches).collect::<Result<_, _>>()?;
@@ -214,13 +285,8 @@ impl Stage for GraspEval {
             let decomposed = SimObject::new(id, mesh, Vec::new(), p.trial.density_kg_m3)
                 .map_err(StageError::msg)?;
             for &task in &p.tasks {
-                let part = parts
-                    .get(id)
-                    .and_then(|ps| ps.iter().find(|(t, _)| *t == task));
-                let points = match (task, part) {
-                    (Task::Lift, _) => Vec::new(),
-                    (_, Some((_, points))) => points.clone(),
-                    (_, None) => continue, // the object does not afford the task
+                let Some(points) = task_part(&parts, id, task) else {
+                    continue; // the object does not afford the task
                 };
                 // Methods are compared on the same objects: an object that one method has
                 // no grasp for (its query grid was empty, say) is left out of every method.
@@ -243,30 +309,46 @@ impl Stage for GraspEval {
                     ));
                     continue;
                 }
+                let first = jobs.len();
                 for (method, grasp) in p.methods.iter().zip(grasps.into_iter().flatten()) {
                     jobs.push(Job {
                         object: k,
                         task,
-                        method,
+                        method: method.clone(),
                         grasp: grasp.clone(),
                     });
                 }
+                let model = decomposed.with_part(points).map_err(StageError::msg)?;
+                if let Some(policies) = &policies {
+                    let at = p
+                        .methods
+                        .iter()
+                        .position(|m| *m == refined_method)
+                        .unwrap_or(0);
+                    let base = &jobs[first + at].grasp;
+                    if let Some(grasp) = policies
+                        .refine(task, &model, base, &p.trial)
+                        .map_err(StageError::msg)?
+                    {
+                        jobs.push(Job {
+                            object: k,
+                            task,
+                            method: format!("{refined_method}+ppo"),
+                            grasp,
+                        });
+                    }
+                }
                 if p.random {
                     let mut rng = ctx.rng(&[b"random", id.as_bytes(), task.name().as_bytes()]);
-                    let centre = &jobs[jobs.len() - p.methods.len()].grasp;
-                    let grasp = random_near(centre, p.random_region_m, &mut rng);
+                    let grasp = random_near(&jobs[first].grasp, p.random_region_m, &mut rng);
                     jobs.push(Job {
                         object: k,
                         task,
-                        method: "random",
+                        method: "random".into(),
                         grasp,
                     });
                 }
-                models.push((
-                    k,
-                    task,
-                    decomposed.with_part(points).map_err(StageError::msg)?,
-                ));
+                models.push((k, task, model));
             }
         }
         if jobs.is_empty() {
@@ -336,11 +418,13 @@ impl Stage for GraspEval {
                 trials.push(id, category, job, n, o);
             }
         }
-        let order = |m: &str| {
-            if m == "random" {
-                usize::MAX
-            } else {
-                p.methods.iter().position(|x| x == m).unwrap_or(0)
+        // The methods in their order, each refined one after its base, the floor last.
+        let order = |m: &str| match m {
+            "random" => usize::MAX,
+            m => {
+                let base = m.strip_suffix("+ppo").unwrap_or(m);
+                let at = p.methods.iter().position(|x| x == base).unwrap_or(0);
+                2 * at + m.ends_with("+ppo") as usize
             }
         };
         let task_order = |t: &str| {
@@ -354,7 +438,7 @@ impl Stage for GraspEval {
         for ((task, method), (_, n, wins)) in &rows {
             let (lo, hi) = wilson(*wins, *n);
             outputs = outputs.summary(format!(
-                "{task:<13} {method:<16} {:5.1} % [{:.1}, {:.1}] ({wins}/{n})",
+                "{task:<13} {method:<18} {:5.1} % [{:.1}, {:.1}] ({wins}/{n})",
                 100.0 * *wins as f64 / *n as f64,
                 100.0 * lo,
                 100.0 * hi

@@ -1,18 +1,21 @@
 //! Grasp execution: the Schunk Dexterous Hand in a rapier3d simulation ([`hand`]), one
 //! trial of a grasp on a true object mesh with the test of each task ([`trial`]), the
-//! transfer of a knowledge-base grasp to the SDH ([`transfer`]), and the `grasp.eval`
-//! stage that scores methods by success rate ([`eval`]).
+//! transfer of a knowledge-base grasp to the SDH ([`transfer`]), PPO refinement of
+//! retrieved grasps (`grasp.train`, [`refine`]), and the `grasp.eval` stage that scores
+//! methods by success rate ([`eval`]).
 //!
 //! Trials run on one thread with rapier's enhanced determinism, so the same object,
 //! grasp, task and seed give the same outcome on any machine and with any number of jobs.
 
 pub mod eval;
 pub mod hand;
+pub mod refine;
 pub mod transfer;
 pub mod trial;
 
 pub use eval::GraspEval;
 pub use hand::{HandParams, JOINT_LIMITS, JOINT_NAMES, Joints};
+pub use refine::GraspTrain;
 pub use trial::{Grasp, Outcome, SimObject, Task, TrialParams, trial};
 
 #[cfg(test)]

@@ -251,7 +251,7 @@ pub struct SimObject {
     pub mass_kg: f64,
     /// The lowest point and the centre of the bounding box, in the object frame.
     floor_z: f64,
-    centre: [f64; 2],
+    centre: [f64; 3],
     /// Sample points of the labelled part (object frame); empty when none is labelled.
     part: Vec<[f64; 3]>,
 }
@@ -300,7 +300,7 @@ impl SimObject {
             shape,
             mass_kg: volume * density_kg_m3,
             floor_z: lo[2],
-            centre: [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0],
+            centre: [0, 1, 2].map(|k| (lo[k] + hi[k]) / 2.0),
             part: Vec::new(),
         }
         .with_part(part)
@@ -331,6 +331,11 @@ impl SimObject {
             -self.centre[1] as Real,
             -self.floor_z as Real,
         ))
+    }
+
+    /// The centre of the object's bounding box, in the object frame.
+    pub fn centre(&self) -> [f64; 3] {
+        self.centre
     }
 
     fn distance_to_part(&self, p: Vector) -> f64 {
@@ -546,25 +551,29 @@ impl<'o> Scene<'o> {
         c
     }
 
-    /// Runs the whole trial of `task`.
-    pub fn run(mut self, grasp: &Grasp, task: Task) -> Outcome {
+    /// Settles the object, brings the palm to the grasp pose and closes the fingers; returns
+    /// where the object settled and the contacts once the fingers have closed.
+    pub fn grip(&mut self, grasp: &Grasp) -> (Vector, Contacts) {
         let p = self.params.clone();
         let target = clamp_to_limits(&grasp.joints);
         let open = open_posture(&target, p.open_rad);
         let zero = Vector::ZERO;
         let at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
-
         self.move_for(p.settle_s, (zero, open), (zero, open), |_| true);
         let settled = self.object_centre();
         self.move_for(p.approach_s, (zero, open), (at_grasp, open), |_| true);
         self.move_for(p.close_s, (at_grasp, open), (at_grasp, target), |_| true);
-        self.move_for(
-            p.close_s / 4.0,
-            (at_grasp, target),
-            (at_grasp, target),
-            |_| true,
-        );
-        let closed = self.contacts();
+        let hold = (at_grasp, target);
+        self.move_for(p.close_s / 4.0, hold, hold, |_| true);
+        (settled, self.contacts())
+    }
+
+    /// Runs the whole trial of `task`.
+    pub fn run(mut self, grasp: &Grasp, task: Task) -> Outcome {
+        let p = self.params.clone();
+        let target = clamp_to_limits(&grasp.joints);
+        let at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
+        let (settled, closed) = self.grip(grasp);
         let on_part = if closed.total > 0.0 {
             closed.on_part / closed.total
         } else {

@@ -239,6 +239,61 @@ impl ActorCritic {
         Self::mlp(&self.critic, observations).reshape([rows])
     }
 
+    /// The network whose [`parameters`](Self::parameters) are `values`.
+    pub fn from_parameters(
+        observations: usize,
+        actions: usize,
+        hidden: usize,
+        values: &[f32],
+    ) -> Result<ActorCritic, String> {
+        let device = Device::flex();
+        let shapes = [
+            (observations, hidden),
+            (hidden, hidden),
+            (hidden, actions),
+            (observations, hidden),
+            (hidden, hidden),
+            (hidden, 1),
+        ];
+        let expected: usize = shapes.iter().map(|(i, o)| i * o + o).sum::<usize>() + actions;
+        if values.len() != expected || values.iter().any(|v| !v.is_finite()) {
+            return Err(format!(
+                "a policy of {observations} inputs, {hidden} hidden and {actions} outputs has {expected} finite weights, not {} values",
+                values.len()
+            ));
+        }
+        let mut at = 0;
+        let mut take = |n: usize| {
+            at += n;
+            values[at - n..at].to_vec()
+        };
+        let mut dense = |(i, o): (usize, usize)| Dense {
+            weight: Param::from_data(TensorData::new(take(i * o), [i, o]), &device),
+            bias: Param::from_data(TensorData::new(take(o), [o]), &device),
+        };
+        let actor = [dense(shapes[0]), dense(shapes[1]), dense(shapes[2])];
+        let critic = [dense(shapes[3]), dense(shapes[4]), dense(shapes[5])];
+        let log_std = Param::from_data(TensorData::new(take(actions), [actions]), &device);
+        Ok(ActorCritic {
+            actor,
+            critic,
+            log_std,
+        })
+    }
+
+    /// The deterministic action (the policy's mean) for one observation.
+    pub fn act(&self, observation: &[f32]) -> Vec<f32> {
+        let device = self.log_std.val().device();
+        let x = Tensor::from_data(
+            TensorData::new(observation.to_vec(), [1, observation.len()]),
+            &device,
+        );
+        self.mean(x)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 tensors")
+    }
+
     /// Every weight, in a fixed order: the policy's bytes.
     pub fn parameters(&self) -> Vec<f32> {
         let mut out: Vec<f32> = self
@@ -572,6 +627,17 @@ mod tests {
             -0.5 * (x / s).powi(2) - s.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln()
         };
         assert!((got - (n(1.0, 1.0) + n(-0.5, 2.0))).abs() < 1e-5, "{got}");
+    }
+
+    #[test]
+    fn a_policy_reads_back_from_its_parameters() {
+        let ppo = learner(3);
+        let values = ppo.net.parameters();
+        let back = ActorCritic::from_parameters(3, 1, 64, &values).unwrap();
+        assert_eq!(back.parameters(), values);
+        let obs = [0.5, -0.2, 0.1];
+        assert_eq!(back.act(&obs), ppo.net.act(&obs));
+        assert!(ActorCritic::from_parameters(3, 1, 64, &values[1..]).is_err());
     }
 
     #[test]
