@@ -179,15 +179,27 @@ fn input_labels(stage: &PlannedStage) -> Vec<String> {
         .collect()
 }
 
+/// The manifests of the stages a stage reads, by stage index: only those, so that handing
+/// them to a running stage costs its inputs, not the whole plan.
+type Upstream = BTreeMap<usize, Manifest>;
+
+fn upstream_of(stage: &PlannedStage, manifests: &[Option<Manifest>]) -> Upstream {
+    stage
+        .inputs
+        .iter()
+        .filter_map(|(_, from, _)| Some((*from, manifests[*from].clone()?)))
+        .collect()
+}
+
 fn key_parts(
     plan: &Plan,
     stage: &PlannedStage,
-    upstream: &[Option<Manifest>],
+    upstream: &Upstream,
 ) -> Result<Option<(KeyParts, BTreeMap<String, InputRef>)>, String> {
     let mut inputs = BTreeMap::new();
     let mut refs = BTreeMap::new();
     for (slot, (_, from, output)) in input_labels(stage).iter().zip(&stage.inputs) {
-        let Some(m) = &upstream[*from] else {
+        let Some(m) = upstream.get(from) else {
             return Ok(None);
         };
         let Some(a) = m.outputs.get(output) else {
@@ -252,7 +264,7 @@ fn reasons(
 fn execute(
     plan: &Plan,
     index: usize,
-    upstream: &[Option<Manifest>],
+    upstream: &Upstream,
     cache: &Cache,
     previous: Option<&RunRecord>,
     reporter: &Reporter,
@@ -306,7 +318,7 @@ fn execute(
             Ok(table) => inputs.insert(slot, table),
             Err(e @ (CacheError::Corrupt { .. } | CacheError::Missing { .. })) => {
                 cache.discard(hash);
-                if let Some(m) = &upstream[*from] {
+                if let Some(m) = upstream.get(from) {
                     cache.remove_manifest(&m.key);
                 }
                 return Outcome::CorruptInput {
@@ -444,7 +456,7 @@ pub fn run(
                     if ready {
                         status[i] = Status::Running;
                         running += 1;
-                        let upstream = manifests.clone();
+                        let upstream = upstream_of(&plan.stages[i], &manifests);
                         let (tx, previous) = (tx.clone(), previous.as_ref());
                         scope.spawn(move || {
                             // A panicking stage fails alone: its lock is released as the
@@ -578,7 +590,7 @@ fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
             seconds: 0.0,
             summary: Vec::new(),
         };
-        match key_parts(plan, stage, &manifests) {
+        match key_parts(plan, stage, &upstream_of(stage, &manifests)) {
             Ok(Some((parts, _))) => {
                 let key = parts.key();
                 match cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
