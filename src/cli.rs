@@ -99,7 +99,8 @@ enum Command {
         #[arg(long, default_value_t = 5)]
         rows: usize,
     },
-    /// Write one object's grid (.ply, .obj, .binvox) or one view's depth (.png).
+    /// Write one object's grid (.ply, .obj, .binvox), one view's depth (.png), or a grasp of
+    /// `grasp.eval` for a robot (.json) or to look at with its object (.obj, .ply).
     Export {
         pipeline: PathBuf,
         stage: String,
@@ -107,6 +108,12 @@ enum Command {
         object: String,
         #[arg(long)]
         view: Option<u32>,
+        /// A grasp's task (with a `grasp.eval` stage).
+        #[arg(long)]
+        task: Option<String>,
+        /// A grasp's method (with a `grasp.eval` stage).
+        #[arg(long)]
+        method: Option<String>,
         #[arg(long)]
         variant: Option<String>,
         #[arg(long)]
@@ -328,15 +335,36 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             stage,
             object,
             view,
+            task,
+            method,
             variant,
             output,
             out,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
             let cache = open_cache(&cli.cache)?;
-            let (table, _, _) = output_table(&plan, &cache, &stage, output.as_deref())?;
-            let line = crate::export::export(&table, &object, view, &out)
-                .map_err(|e| format!("error: {e}"))?;
+            let is_grasp_eval = plan
+                .index_of(&stage)
+                .is_some_and(|i| plan.stages[i].kind == "grasp.eval");
+            let line = if is_grasp_eval {
+                let (Some(task), Some(method)) = (task, method) else {
+                    return Err("error: a grasp is exported with --task and --method (see `volgrasp show P STAGE --output grasps`)".into());
+                };
+                let (grasps, _, _) = output_table(&plan, &cache, &stage, Some("grasps"))?;
+                let i = plan.index_of(&stage).expect("checked above");
+                let (_, from, slot_output) = plan.stages[i]
+                    .inputs
+                    .iter()
+                    .find(|(slot, ..)| slot == "objects")
+                    .expect("grasp.eval has an objects input");
+                let (objects, _, _) =
+                    output_table(&plan, &cache, &plan.stages[*from].name, Some(slot_output))?;
+                crate::export::export_grasp(&grasps, &objects, (&object, &task, &method), &out)
+            } else {
+                let (table, _, _) = output_table(&plan, &cache, &stage, output.as_deref())?;
+                crate::export::export(&table, &object, view, &out)
+            }
+            .map_err(|e| format!("error: {e}"))?;
             outln!("{line}");
             Ok(ExitCode::SUCCESS)
         }

@@ -1,5 +1,5 @@
-//! `volgrasp export`: one object's grid as a mesh (PLY/OBJ) or `.binvox`, or one view's
-//! depth image as a 16-bit PNG.
+//! `volgrasp export`: one object's grid as a mesh (PLY/OBJ) or `.binvox`, one view's depth
+//! image as a 16-bit PNG, or a grasp for a robot (JSON) or to look at (OBJ/PLY).
 
 use std::fs::File;
 use std::io::BufWriter;
@@ -102,4 +102,20 @@ pub fn export(
             "cannot export to `.{other}`: use .ply, .obj or .binvox for grids, .png for depth images"
         )),
     }
+}
+
+/// Writes one grasp of a `grasp.eval` `grasps` table; `objects` is that stage's meshes
+/// table, for the object the hand holds.
+pub fn export_grasp(
+    grasps: &RecordBatch,
+    objects: &RecordBatch,
+    (object, task, method): (&str, &str, &str),
+    out: &Path,
+) -> Result<String, String> {
+    let meshes = volgrasp_objects::read_meshes(objects).map_err(|e| e.to_string())?;
+    let (_, _, mesh) = meshes
+        .iter()
+        .find(|(id, ..)| id == object)
+        .ok_or_else(|| format!("no object `{object}` among the grasped objects"))?;
+    volgrasp_grasp::export::write_grasp(grasps, mesh, (object, task, method), out)
 }

@@ -455,6 +455,56 @@ fn retrieved_grasps_are_tried_and_scored_with_intervals_reproducibly() {
     };
     assert_eq!(policies("cache"), policies("other"));
 
+    // A tried grasp, for a robot and to look at.
+    let grasps = p.run(&[
+        "show", "p.toml", "grasp", "--output", "grasps", "--format", "json",
+    ]);
+    let grasps: Vec<serde_json::Value> = serde_json::from_str(&grasps.stdout).unwrap();
+    let object = grasps[0]["object_id"].as_str().unwrap();
+    let args = |out: &str| {
+        p.run(&[
+            "export",
+            "p.toml",
+            "grasp",
+            "--object",
+            object,
+            "--task",
+            "lift",
+            "--method",
+            "space_carving",
+            "--out",
+            out,
+        ])
+    };
+    let json = args("g.json");
+    assert_eq!(json.code, 0, "{}", json.stderr);
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p.path("g.json")).unwrap()).unwrap();
+    assert_eq!(doc["joints"].as_object().unwrap().len(), 8);
+    assert!(
+        doc["joints"]["thumb_3"].is_number() && doc["palm_pose"][3][3] == 1.0,
+        "{doc}"
+    );
+    let obj = args("g.obj");
+    assert_eq!(obj.code, 0, "{}", obj.stderr);
+    let faces = std::fs::read_to_string(p.path("g.obj"))
+        .unwrap()
+        .lines()
+        .filter(|l| l.starts_with("f "))
+        .count();
+    assert!(
+        faces > 300,
+        "the hand alone has 300 faces, with the object more: {faces}"
+    );
+    let no_method = p.run(&[
+        "export", "p.toml", "grasp", "--object", object, "--out", "x.json",
+    ]);
+    assert!(
+        no_method.stderr.contains("--task and --method"),
+        "{}",
+        no_method.stderr
+    );
+
     // A reconstructions table must be narrowed to one view count.
     p.write(
         "bad.toml",

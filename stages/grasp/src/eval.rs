@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{
     Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column, limits,
-    list_values,
+    list_column, list_values,
 };
 
 use crate::refine::Policies;
@@ -210,6 +210,10 @@ impl Stage for GraspEval {
         Slot::new(
             "trials",
             "object_id, category, task, method, trial, success, reason, slip_m, press_force_n",
+        ),
+        Slot::new(
+            "grasps",
+            "object_id, task, method, palm (4x4 row-major, object frame, m), joints (the 8 SDH joints in URDF order, rad): the grasp each method tried (`volgrasp export` writes one for a robot)",
         ),
     ];
 
@@ -478,7 +482,40 @@ impl Stage for GraspEval {
                 Float64Array::from_iter_values(rows.iter().map(|r| wilson(r.1.2, r.1.1).1)),
             )
             .build()?;
+        let grasps = TableBuilder::new()
+            .column(
+                "object_id",
+                StringArray::from_iter_values(jobs.iter().map(|j| &meshes[j.object].0)),
+            )
+            .column(
+                "task",
+                StringArray::from_iter_values(jobs.iter().map(|j| j.task.name())),
+            )
+            .column(
+                "method",
+                StringArray::from_iter_values(jobs.iter().map(|j| &j.method)),
+            )
+            .column(
+                "palm",
+                list_column::<Float64Type>(
+                    &jobs
+                        .iter()
+                        .map(|j| j.grasp.palm.to_vec())
+                        .collect::<Vec<_>>(),
+                ),
+            )
+            .column(
+                "joints",
+                list_column::<Float64Type>(
+                    &jobs
+                        .iter()
+                        .map(|j| j.grasp.joints.to_vec())
+                        .collect::<Vec<_>>(),
+                ),
+            )
+            .build()?;
         Ok(outputs
+            .with("grasps", grasps)
             .with("success", success)
             .with("trials", trials.table()?))
     }

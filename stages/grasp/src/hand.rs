@@ -30,6 +30,7 @@
 
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
+use volgrasp_geometry::Mesh;
 
 /// The URDF names of the eight joints, in [`Joints`] order.
 pub const JOINT_NAMES: [&str; 8] = [
@@ -163,6 +164,52 @@ impl HandParams {
             _ => (vec(-r, 0.0, h), vec(1.0, 0.0, 0.0)),
         }
     }
+}
+
+/// The hand's surface at a palm pose (row-major 4×4) and joint angles, by forward
+/// kinematics: the palm a box, each phalanx a cylinder of the capsule's radius — to look
+/// at in MeshLab or Blender, not to simulate.
+pub fn posed_surface(params: &HandParams, palm: &[f64; 16], joints: &Joints) -> Mesh {
+    use volgrasp_geometry::shapes::{cuboid, cylinder};
+    let palm = Pose::from_mat4(
+        rapier3d::glamx::Mat4::from_cols_array(&palm.map(|x| x as f32)).transpose(),
+    );
+    let joints = clamp_to_limits(joints);
+    let mut surface = Mesh::default();
+    let mut add = |mut part: Mesh, pose: Pose| {
+        part.map_vertices(|v| {
+            let p = pose.transform_point(Vector::new(v[0] as Real, v[1] as Real, v[2] as Real));
+            [p.x as f64, p.y as f64, p.z as f64]
+        });
+        surface.append(&part);
+    };
+    let s = params.palm_half_side_m;
+    add(cuboid([-s, -s, -s / 2.0], [s, s, 0.0]), palm);
+    let r = params.finger_radius_m;
+    for finger in 0..3 {
+        let (at, closes_towards) = params.finger_base(finger);
+        let flex_axis = Vector::Z.cross(closes_towards);
+        let mut frame = palm * Pose::from_translation(at);
+        let first = if finger < 2 {
+            let axis = if finger == 0 { Vector::Z } else { -Vector::Z };
+            frame = frame
+                * Pose::from_rotation(Rotation::from_axis_angle(axis, joints[finger * 3] as Real));
+            finger * 3 + 1
+        } else {
+            6
+        };
+        let proximal = frame
+            * Pose::from_rotation(Rotation::from_axis_angle(flex_axis, joints[first] as Real));
+        add(cylinder(r, 0.0, params.proximal_m, 12), proximal);
+        let distal = proximal
+            * Pose::from_translation(Vector::new(0.0, 0.0, params.proximal_m as Real))
+            * Pose::from_rotation(Rotation::from_axis_angle(
+                flex_axis,
+                joints[first + 1] as Real,
+            ));
+        add(cylinder(r, 0.0, params.distal_m, 12), distal);
+    }
+    surface
 }
 
 fn vec(x: f64, y: f64, z: f64) -> Vector {

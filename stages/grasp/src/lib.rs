@@ -8,6 +8,7 @@
 //! grasp, task and seed give the same outcome on any machine and with any number of jobs.
 
 pub mod eval;
+pub mod export;
 pub mod hand;
 pub mod refine;
 pub mod transfer;
@@ -159,6 +160,26 @@ mod tests {
                 .unwrap()
         });
         assert_eq!(a, c);
+    }
+
+    #[test]
+    fn the_posed_surface_reaches_as_far_as_the_fingers_do() {
+        let p = HandParams::default();
+        let identity = [
+            1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let straight = hand::posed_surface(&p, &identity, &[0.0; 8]);
+        let (_, hi) = straight.bounds().unwrap();
+        let reach = p.base_height_m + p.proximal_m + p.distal_m;
+        assert!((hi[2] - reach).abs() < 1e-4, "{} vs {reach}", hi[2]);
+        // Flexed 90° at the proximal joints, the fingers lie flat over the palm.
+        let flexed = hand::posed_surface(&p, &identity, &[0.0, 1.6, 0.0, 0.0, 1.6, 0.0, 1.6, 0.0]);
+        let (_, hi) = flexed.bounds().unwrap();
+        assert!(
+            hi[2] < p.base_height_m + p.finger_radius_m + 1e-3,
+            "{}",
+            hi[2]
+        );
     }
 
     #[test]
