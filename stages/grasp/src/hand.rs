@@ -168,7 +168,8 @@ impl HandParams {
 
 /// The hand's surface at a palm pose (row-major 4×4) and joint angles, by forward
 /// kinematics: the palm a box, each phalanx a cylinder of the capsule's radius — to look
-/// at in MeshLab or Blender, not to simulate.
+/// at in MeshLab or Blender, not to simulate. At a grasp's joint targets the fingers pass
+/// into the object by as much as the simulated fingers, stopped by it, squeeze it.
 pub fn posed_surface(params: &HandParams, palm: &[f64; 16], joints: &Joints) -> Mesh {
     use volgrasp_geometry::shapes::{cuboid, cylinder};
     let palm = Pose::from_mat4(
