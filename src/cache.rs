@@ -90,6 +90,9 @@ pub struct Manifest {
     pub inputs: BTreeMap<String, InputRef>,
     /// blake3 over the external files the stage read (e.g. a mesh folder), if any.
     pub external: Option<String>,
+    /// The compute backend, for stages whose bytes depend on it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backend: Option<String>,
     pub outputs: BTreeMap<String, ArtifactRef>,
     pub summary: Vec<String>,
     pub seconds: f64,
@@ -134,16 +137,19 @@ impl Cache {
         if !is_new && !is_cache(root) {
             return Err(not_a_cache(root));
         }
+        // The marker first: a run starting beside this one then sees a cache, never a
+        // folder that is being filled without one.
+        fs::create_dir_all(root).map_err(io_err(root))?;
+        let marker = root.join(MARKER);
+        if !marker.exists() {
+            fs::write(&marker, "1\n").map_err(io_err(&marker))?;
+        }
         for dir in ["artifacts", "stages", "runs", "locks", "tmp"] {
             fs::create_dir_all(root.join(dir)).map_err(io_err(root))?;
         }
         let readme = root.join("README.md");
         if !readme.exists() {
             let _ = fs::write(&readme, README);
-        }
-        let marker = root.join(MARKER);
-        if !marker.exists() {
-            fs::write(&marker, "1\n").map_err(io_err(&marker))?;
         }
         Ok(Cache {
             root: Arc::new(root.to_path_buf()),

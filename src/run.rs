@@ -25,6 +25,10 @@ pub struct KeyParts {
     /// slot → content hash of the table it receives
     pub inputs: BTreeMap<String, String>,
     pub external: Option<String>,
+    /// The compute backend, for stages whose bytes depend on it (absent otherwise, so the
+    /// keys of every other stage are what they were).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub backend: Option<String>,
 }
 
 impl KeyParts {
@@ -64,6 +68,13 @@ impl KeyParts {
         }
         if old.external != self.external {
             reasons.push("external files changed".into());
+        }
+        if old.backend != self.backend {
+            reasons.push(format!(
+                "compute backend changed from {} to {}",
+                old.backend.as_deref().unwrap_or("none"),
+                self.backend.as_deref().unwrap_or("none")
+            ));
         }
         reasons
     }
@@ -225,6 +236,7 @@ fn key_parts(
         seed: plan.seed,
         inputs,
         external: external_hash(plan, stage)?,
+        backend: stage.stage.backend().map(str::to_string),
     };
     Ok(Some((parts, refs)))
 }
@@ -385,6 +397,7 @@ fn execute(
         seed: parts.seed,
         inputs: refs,
         external: parts.external.clone(),
+        backend: parts.backend.clone(),
         outputs: artifacts,
         summary: outputs.summary.clone(),
         seconds,
@@ -649,4 +662,30 @@ pub fn fresh_manifest(plan: &Plan, cache: &Cache, stage: &str) -> Result<Manifes
             plan.file.display()
         )
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parts(backend: Option<&str>) -> KeyParts {
+        KeyParts {
+            kind: "rgan.train".into(),
+            version: 2,
+            params: serde_json::json!({ "epochs": 3 }),
+            seed: 7,
+            inputs: BTreeMap::new(),
+            external: None,
+            backend: backend.map(str::to_string),
+        }
+    }
+
+    #[test]
+    fn the_compute_backend_is_part_of_the_key_and_absent_where_no_stage_names_one() {
+        assert_ne!(parts(Some("flex")).key(), parts(Some("tch")).key());
+        assert_ne!(parts(None).key(), parts(Some("flex")).key());
+        // Without a backend the key is the one earlier releases computed, field for field.
+        let json = serde_json::to_string(&parts(None)).unwrap();
+        assert!(!json.contains("backend"), "{json}");
+    }
 }

@@ -114,6 +114,14 @@ pub trait Stage: Send + Sync + 'static {
         Ok(Vec::new())
     }
 
+    /// What besides params and inputs decides the bytes this build computes, such as the
+    /// compute backend a network runs on (burn's flex, libtorch and wgpu draw different
+    /// random numbers). It is part of the cache key, so results of one backend are never
+    /// served to another. Default: nothing.
+    fn backend(&self) -> Option<&'static str> {
+        None
+    }
+
     fn run(
         &self,
         params: &Self::Params,
@@ -139,6 +147,7 @@ pub trait DynStage: Send + Sync {
         params: &serde_json::Value,
         base: &Path,
     ) -> Result<Vec<PathBuf>, StageError>;
+    fn backend(&self) -> Option<&'static str>;
     fn run(
         &self,
         params: &serde_json::Value,
@@ -178,6 +187,9 @@ impl<S: Stage> DynStage for S {
     ) -> Result<Vec<PathBuf>, StageError> {
         let params = typed::<S::Params>(params.clone()).map_err(|e| StageError::msg(e.message))?;
         Stage::external_files(self, &params, base)
+    }
+    fn backend(&self) -> Option<&'static str> {
+        Stage::backend(self)
     }
     fn run(
         &self,

@@ -10,16 +10,7 @@ use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Distribution, Tensor};
-use volgrasp_rgan::{TrainParams, compute_device, init_networks};
-
-/// The backend `compute_device` picks under this build's features.
-const BACKEND: &str = if cfg!(feature = "wgpu") {
-    "wgpu"
-} else if cfg!(feature = "tch") {
-    "tch (libtorch)"
-} else {
-    "flex"
-};
+use volgrasp_rgan::{BACKEND, TrainParams, compute_device, init_networks};
 
 fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
     let mut times: Vec<f64> = (0..runs)

@@ -27,6 +27,16 @@ pub use train::{RganTrain, TrainParams, mean_iou, train};
 
 use burn::tensor::Device;
 
+/// The backend [`compute_device`] picks under this build's features; it is part of the
+/// neural stages' cache keys.
+pub const BACKEND: &str = if cfg!(feature = "wgpu") {
+    "wgpu"
+} else if cfg!(feature = "tch") {
+    "tch"
+} else {
+    "flex"
+};
+
 /// The device the networks run on: the GPU with the `wgpu` feature, else libtorch's CPU
 /// with `tch`, else burn's pure-Rust CPU backend.
 pub fn compute_device() -> Device {

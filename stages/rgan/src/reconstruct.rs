@@ -62,6 +62,10 @@ impl Stage for Reconstruct {
         "object_id, category, split, method, views, grid box, grid (bit-packed), occupied, probabilities",
     )];
 
+    fn backend(&self) -> Option<&'static str> {
+        Some(crate::BACKEND)
+    }
+
     fn validate(&self, p: &ReconstructParams) -> Result<(), ParamError> {
         check_views_and_subset(&p.views, &p.subset)?;
         if p.method.is_empty() {

@@ -156,6 +156,10 @@ impl Stage for RganTrain {
         ),
     ];
 
+    fn backend(&self) -> Option<&'static str> {
+        Some(crate::BACKEND)
+    }
+
     fn validate(&self, p: &TrainParams) -> Result<(), ParamError> {
         let positive = [
             ("width", p.width),
