@@ -5,8 +5,9 @@
 //!   artifacts/ab/<blake3>.arrow   stage outputs, Arrow IPC (LZ4), named by the hash of their bytes
 //!   stages/ab/<key>.json          manifest of one stage execution: key, params, input and
 //!                                 output hashes, timings; written last, so it is the commit
-//!   runs/<pipeline>/<variant>.json  the stage keys of the latest run of each pipeline
-//!                                 variant: the roots that `gc` keeps, and what `status` diffs
+//!   runs/<pipeline>-<file>/<variant>.json  the stage keys of the latest run of each
+//!                                 variant of each pipeline file (<file>: a hash of its
+//!                                 path): the roots that `gc` keeps, and what `status` diffs
 //!   locks/<key>.lock              held while a stage computes, so two runs compute it once
 //!   tmp/                          files being written; renamed into place when complete
 //!   lock                          shared by runs, exclusive for `gc`
@@ -244,10 +245,13 @@ impl Cache {
             .join(format!("{key}.json"))
     }
 
-    fn run_path(&self, pipeline: &str, variant: &str) -> PathBuf {
+    /// Runs are recorded per pipeline file, not per pipeline name: an edited copy of a file
+    /// that keeps its name has records of its own and cannot orphan the original's results.
+    fn run_path(&self, pipeline: &str, file: &str, variant: &str) -> PathBuf {
+        let file_hash = blake3::hash(file.as_bytes()).to_hex();
         self.root
             .join("runs")
-            .join(pipeline)
+            .join(format!("{pipeline}-{}", &file_hash[..12]))
             .join(format!("{variant}.json"))
     }
 
@@ -380,15 +384,21 @@ impl Cache {
     /// Records a run; an unchanged record is not rewritten, so a fully cached rerun writes
     /// nothing (and works on a full disk).
     pub fn write_run(&self, record: &RunRecord) -> Result<(), CacheError> {
-        if self.read_run(&record.pipeline, &record.variant).as_ref() == Some(record) {
+        if self
+            .read_run(&record.pipeline, &record.file, &record.variant)
+            .as_ref()
+            == Some(record)
+        {
             return Ok(());
         }
         let bytes = serde_json::to_vec_pretty(record).expect("run records serialize");
-        self.write_atomic(&self.run_path(&record.pipeline, &record.variant), &bytes)
+        let path = self.run_path(&record.pipeline, &record.file, &record.variant);
+        self.write_atomic(&path, &bytes)
     }
 
-    pub fn read_run(&self, pipeline: &str, variant: &str) -> Option<RunRecord> {
-        parse_run(&fs::read(self.run_path(pipeline, variant)).ok()?).ok()
+    /// The last run of `variant` of the pipeline `pipeline` in `file` (its canonical path).
+    pub fn read_run(&self, pipeline: &str, file: &str, variant: &str) -> Option<RunRecord> {
+        parse_run(&fs::read(self.run_path(pipeline, file, variant)).ok()?).ok()
     }
 
     /// Every run record; one that does not parse is an error, since `gc` would otherwise

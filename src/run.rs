@@ -412,6 +412,15 @@ fn execute(
     Outcome::Done(Box::new(manifest), r)
 }
 
+/// The pipeline file as run records name it: its canonical path, so that the same file
+/// reached by another relative path finds its records.
+fn record_file(plan: &Plan) -> String {
+    std::fs::canonicalize(&plan.file)
+        .unwrap_or_else(|_| plan.file.clone())
+        .display()
+        .to_string()
+}
+
 fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     let text = panic
         .downcast_ref::<&str>()
@@ -433,7 +442,7 @@ pub fn run(
     cancel: &AtomicBool,
 ) -> Result<Report, RunError> {
     let _shared = cache.lock_shared()?;
-    let previous = cache.read_run(&plan.pipeline, plan.variant_label());
+    let previous = cache.read_run(&plan.pipeline, &record_file(plan), plan.variant_label());
     let n = plan.stages.len();
     #[derive(Clone, PartialEq)]
     enum Status {
@@ -565,7 +574,7 @@ pub fn run(
     let recorded = cache.write_run(&RunRecord {
         pipeline: plan.pipeline.clone(),
         variant: plan.variant_label().to_string(),
-        file: plan.file.display().to_string(),
+        file: record_file(plan),
         stages,
     });
     if let Some((stage, message)) = failure {
@@ -590,7 +599,7 @@ pub fn status(plan: &Plan, cache: &Cache) -> Report {
 
 /// The status report, and the manifest of every fresh stage.
 fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
-    let previous = cache.read_run(&plan.pipeline, plan.variant_label());
+    let previous = cache.read_run(&plan.pipeline, &record_file(plan), plan.variant_label());
     let mut manifests: Vec<Option<Manifest>> = vec![None; plan.stages.len()];
     let mut stages = Vec::new();
     for (i, stage) in plan.stages.iter().enumerate() {

@@ -231,6 +231,22 @@ fn a_failed_run_records_what_it_finished_so_gc_keeps_it() {
 }
 
 #[test]
+fn an_edited_copy_with_the_same_name_does_not_orphan_the_originals_results() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    p.write("copy/p.toml", &SMALL.replace("views = 2", "views = 3"));
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    assert_eq!(p.run(&["run", "copy/p.toml"]).code, 0);
+    assert_eq!(p.run(&["gc"]).code, 0);
+    let again = p.run(&["run", "p.toml", "--json"]);
+    assert!(
+        again.states().iter().all(|(_, s)| s == "cached"),
+        "{:?}",
+        again.states()
+    );
+}
+
+#[test]
 fn a_closed_pipe_ends_the_output_quietly() {
     let p = Project::new();
     let mut child = p
