@@ -60,7 +60,7 @@ fn held_out_rescanned_objects_retrieve_their_class() {
         all["top1"].as_f64().unwrap(),
         all["chance_top1"].as_f64().unwrap(),
     );
-    assert_eq!(all["queries"], 10);
+    assert_eq!(all["queries"], 12);
     assert!(
         top1 >= 3.0 * chance && top1 >= 0.5,
         "top-1 {top1} against chance {chance}"

@@ -13,9 +13,12 @@ use volgrasp_geometry::shapes::{along_axis, cuboid, cylinder, placed, revolve, t
 
 use crate::affordpose::{Interaction, label_name, to_json};
 
-/// The classes of the built-in knowledge base.
+/// The classes of the built-in knowledge base. Some are near misses of one another, so that
+/// retrieval has to tell them apart: cups, mugs and small pots of overlapping sizes (a cup is
+/// a mug without its handle), bottles and spray bottles, knives and spatulas.
 pub const CLASSES: &[&str] = &[
-    "mug", "pot", "bottle", "knife", "hammer", "scissors", "spray", "drill", "box", "lid",
+    "mug", "cup", "pot", "bottle", "knife", "spatula", "hammer", "scissors", "spray", "drill",
+    "box", "lid",
 ];
 
 const NONE: u8 = 0;
@@ -53,8 +56,12 @@ pub fn build(class: &str, rng: &mut ChaCha8Rng, s: usize) -> Vec<(u8, Mesh)> {
             );
             vec![(WRAP, cup(r, 0.005, h, s)), (HANDLE, handle)]
         }
+        "cup" => {
+            let (r, h) = (u(0.035, 0.05), u(0.08, 0.11));
+            vec![(WRAP, cup(r, 0.005, h, s))]
+        }
         "pot" => {
-            let (r, h) = (u(0.08, 0.12), u(0.07, 0.11));
+            let (r, h) = (u(0.05, 0.09), u(0.07, 0.11));
             let (l, w) = (u(0.04, 0.06), u(0.015, 0.025));
             vec![
                 (WRAP, cup(r, 0.004, h, s)),
@@ -101,6 +108,14 @@ pub fn build(class: &str, rng: &mut ChaCha8Rng, s: usize) -> Vec<(u8, Mesh)> {
                         [bl, 0.012 + u(0.0, 0.01), 0.0015],
                     ),
                 ),
+            ]
+        }
+        "spatula" => {
+            let (hl, bl, bw) = (u(0.09, 0.12), u(0.06, 0.09), u(0.025, 0.04));
+            vec![
+                (HANDLE, cuboid([-hl, -0.01, -0.007], [0.0, 0.01, 0.007])),
+                (NONE, cuboid([-0.005, -0.006, -0.002], [0.03, 0.006, 0.002])),
+                (NONE, cuboid([0.03, -bw, -0.0015], [0.03 + bl, bw, 0.0015])),
             ]
         }
         "hammer" => {
