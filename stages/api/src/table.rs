@@ -39,6 +39,18 @@ impl Inputs {
     pub fn get_all(&self, slot: &str) -> &[RecordBatch] {
         self.tables.get(slot).map_or(&[], Vec::as_slice)
     }
+
+    /// The table of an optional input: a slot that takes many, given none or one.
+    pub fn optional(&self, slot: &str) -> Result<Option<&RecordBatch>, StageError> {
+        match self.get_all(slot) {
+            [] => Ok(None),
+            [table] => Ok(Some(table)),
+            more => Err(StageError::msg(format!(
+                "input `{slot}` takes at most one table, not {}",
+                more.len()
+            ))),
+        }
+    }
 }
 
 /// The tables a stage produces, by output name, and a few lines for the run summary.

@@ -12,7 +12,7 @@
 use std::collections::BTreeMap;
 
 use arrow_array::types::Float64Type;
-use arrow_array::{BooleanArray, Float64Array, ListArray, RecordBatch, StringArray, UInt32Array};
+use arrow_array::{BooleanArray, Float64Array, ListArray, StringArray, UInt32Array};
 use rand::RngExt;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -107,18 +107,6 @@ pub(crate) fn parts_by_object(
             .push((task, cloud));
     }
     Ok(out)
-}
-
-/// The table of an optional input (a list slot given zero or one table).
-fn optional<'a>(inputs: &'a Inputs, slot: &str) -> Result<Option<&'a RecordBatch>, StageError> {
-    match inputs.get_all(slot) {
-        [] => Ok(None),
-        [table] => Ok(Some(table)),
-        more => Err(StageError::msg(format!(
-            "`{slot}` takes at most one table, not {}",
-            more.len()
-        ))),
-    }
 }
 
 /// The part a trial of `task` must touch on object `id`: none for lift (any grip lifts),
@@ -267,12 +255,13 @@ impl Stage for GraspEval {
                 matches.len()
             )));
         }
-        let policies = optional(inputs, "policies")?
+        let policies = inputs
+            .optional("policies")?
             .map(Policies::read)
             .transpose()?;
         let refined_method = p.refine.clone().unwrap_or_else(|| p.methods[0].clone());
         let mut meshes = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
-        if let Some(split) = optional(inputs, "split")? {
+        if let Some(split) = inputs.optional("split")? {
             let scored = objects_in(split, &p.subset)?;
             meshes.retain(|(id, ..)| scored.contains(id));
         }
