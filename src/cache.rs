@@ -8,6 +8,11 @@
 //!   runs/<pipeline>-<file>/<variant>.json  the stage keys of the latest run of each
 //!                                 variant of each pipeline file (<file>: a hash of its
 //!                                 path): the roots that `gc` keeps, and what `status` diffs
+//!   checkpoints/<key>/            what a long stage keeps to resume from; removed when the
+//!                                 stage finishes, and by `gc` once no run record names the
+//!                                 stage as interrupted
+//!   file-index.json               content hashes of input files outside the cache, by
+//!                                 their stat (src/file_index.rs)
 //!   locks/<key>.lock              held while a stage computes, so two runs compute it once
 //!   tmp/                          files being written; renamed into place when complete
 //!   lock                          shared by runs, exclusive for `gc`
@@ -32,9 +37,13 @@ use arrow_ipc::reader::FileReader;
 use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
 use serde::{Deserialize, Serialize};
 
+use crate::file_index::FileIndex;
+
 const MARKER: &str = ".volgrasp-cache";
+/// The stat-keyed hashes of the files stages read from outside the cache.
+const FILE_INDEX: &str = "file-index.json";
 const README_TITLE: &str = "# volgrasp cache";
-const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, the checkpoints of interrupted long stages under `checkpoints/`, and the latest run of each pipeline variant under `runs/`.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
+const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, the checkpoints of interrupted long stages under `checkpoints/`, and the latest run of each pipeline variant under `runs/`; `file-index.json` remembers the hashes of input files by their size and times.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
 
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
@@ -107,12 +116,18 @@ pub struct RunRecord {
     pub file: String,
     /// (stage name, key), in dependency order.
     pub stages: Vec<(String, String)>,
+    /// (stage name, key) of the stages a failed or cancelled run stopped in the middle of:
+    /// their checkpoints are kept for the run that resumes them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub interrupted: Vec<(String, String)>,
 }
 
 #[derive(Debug, Default)]
 pub struct GcReport {
     pub artifacts: Vec<PathBuf>,
     pub manifests: Vec<PathBuf>,
+    /// Checkpoint folders of stages no recorded run is still computing or may resume.
+    pub checkpoints: Vec<PathBuf>,
     pub other: Vec<PathBuf>,
     pub bytes: u64,
 }
@@ -128,6 +143,7 @@ pub struct VerifyReport {
 #[derive(Clone)]
 pub struct Cache {
     root: Arc<PathBuf>,
+    files: Arc<FileIndex>,
 }
 
 impl Cache {
@@ -154,6 +170,7 @@ impl Cache {
         }
         Ok(Cache {
             root: Arc::new(root.to_path_buf()),
+            files: Arc::new(FileIndex::new(root.join(FILE_INDEX))),
         })
     }
 
@@ -178,6 +195,19 @@ impl Cache {
 
     pub fn root(&self) -> &Path {
         &self.root
+    }
+
+    /// The blake3 hash of a file outside the cache, memoized by its stat.
+    pub fn hash_file(&self, file: &Path) -> std::io::Result<String> {
+        self.files.hash(file)
+    }
+
+    /// Keeps what [`Cache::hash_file`] learned for the next command.
+    pub fn save_file_index(&self) {
+        self.files.save(|path, bytes| {
+            self.write_atomic(path, bytes)
+                .map_err(|e| std::io::Error::other(e.to_string()))
+        });
     }
 
     fn lock_file(&self, path: &Path) -> Result<File, CacheError> {
@@ -421,32 +451,21 @@ impl Cache {
     /// The files under `dir`, never following a symbolic link (a link is listed as a file:
     /// removing it removes the link, not what it points to).
     fn files_under(&self, dir: &str) -> Vec<PathBuf> {
-        let mut out = Vec::new();
-        let mut stack = vec![self.root.join(dir)];
-        while let Some(d) = stack.pop() {
-            if fs::symlink_metadata(&d).is_ok_and(|m| m.file_type().is_symlink()) {
-                continue;
-            }
-            for entry in fs::read_dir(&d).into_iter().flatten().flatten() {
-                let path = entry.path();
-                match entry.file_type() {
-                    Ok(t) if t.is_dir() => stack.push(path),
-                    _ => out.push(path),
-                }
-            }
-        }
-        out.sort();
-        out
+        files_under(&self.root.join(dir))
     }
 
     /// Removes every manifest and artifact that no recorded run references, plus leftover
     /// temporary and lock files. With `dry_run`, only says what it would remove.
     pub fn gc(&self, dry_run: bool) -> Result<GcReport, CacheError> {
         let _lock = self.lock_exclusive()?;
-        let keys: BTreeSet<String> = self
-            .runs()?
-            .into_iter()
-            .flat_map(|r| r.stages.into_iter().map(|(_, k)| k))
+        let runs = self.runs()?;
+        let keys: BTreeSet<&str> = runs
+            .iter()
+            .flat_map(|r| r.stages.iter().map(|(_, k)| k.as_str()))
+            .collect();
+        let resumable: BTreeSet<&str> = runs
+            .iter()
+            .flat_map(|r| r.interrupted.iter().map(|(_, k)| k.as_str()))
             .collect();
         let mut live_artifacts = BTreeSet::new();
         for key in &keys {
@@ -459,6 +478,25 @@ impl Cache {
             let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
             if !keys.contains(key) {
                 report.manifests.push(path);
+            }
+        }
+        // A checkpoint folder outlives its stage only when the stage stopped early; once no
+        // run record names it as interrupted (the stage finished, or its params moved on),
+        // nothing will ever resume from it.
+        let checkpoint_root = self.root.join("checkpoints");
+        for entry in fs::read_dir(&checkpoint_root)
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if !resumable.contains(entry.file_name().to_string_lossy().as_ref()) {
+                let path = entry.path();
+                let files = files_under(&path);
+                report.bytes += files
+                    .iter()
+                    .map(|f| fs::symlink_metadata(f).map_or(0, |m| m.len()))
+                    .sum::<u64>();
+                report.checkpoints.push(path);
             }
         }
         for path in self.files_under("artifacts") {
@@ -478,6 +516,9 @@ impl Cache {
                 .chain(&report.other)
             {
                 fs::remove_file(path).map_err(io_err(path))?;
+            }
+            for path in &report.checkpoints {
+                remove_entry(path)?;
             }
         }
         Ok(report)
@@ -587,12 +628,47 @@ impl Manifest {
 fn parse_run(bytes: &[u8]) -> Result<RunRecord, String> {
     let record: RunRecord =
         serde_json::from_slice(bytes).map_err(|e| format!("does not parse: {e}"))?;
-    match record.stages.iter().find(|(_, key)| !is_hash(key)) {
+    match record
+        .stages
+        .iter()
+        .chain(&record.interrupted)
+        .find(|(_, key)| !is_hash(key))
+    {
         Some((stage, key)) => Err(format!(
             "names stage `{stage}` by {key:?}, which is not a key"
         )),
         None => Ok(record),
     }
+}
+
+fn files_under(root: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        if fs::symlink_metadata(&d).is_ok_and(|m| m.file_type().is_symlink()) {
+            continue;
+        }
+        for entry in fs::read_dir(&d).into_iter().flatten().flatten() {
+            let path = entry.path();
+            match entry.file_type() {
+                Ok(t) if t.is_dir() => stack.push(path),
+                _ => out.push(path),
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Removes a file, a link (never what it points at) or a folder with all it holds.
+fn remove_entry(path: &Path) -> Result<(), CacheError> {
+    let is_dir = fs::symlink_metadata(path).is_ok_and(|m| m.is_dir());
+    let removed = if is_dir {
+        fs::remove_dir_all(path)
+    } else {
+        fs::remove_file(path)
+    };
+    removed.map_err(io_err(path))
 }
 
 fn is_cache(root: &Path) -> bool {

@@ -372,12 +372,13 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let cache = open_existing_cache(&cli.cache)?;
             let r = cache.gc(dry_run).map_err(|e| format!("error: {e}"))?;
             let verb = if dry_run { "would remove" } else { "removed" };
-            for p in r.manifests.iter().chain(&r.artifacts) {
+            for p in r.manifests.iter().chain(&r.artifacts).chain(&r.checkpoints) {
                 outln!("{verb} {}", p.display());
             }
             outln!(
-                "{verb} {} artifacts ({:.1} MB), {} manifests, {} temporary files",
+                "{verb} {} artifacts and {} abandoned checkpoints ({:.1} MB), {} manifests, {} temporary files",
                 r.artifacts.len(),
+                r.checkpoints.len(),
                 r.bytes as f64 / 1e6,
                 r.manifests.len(),
                 r.other.len()
@@ -404,6 +405,16 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             })
         }
         Command::Kinds { kind } => {
+            if let Some(wanted) = kind.as_deref()
+                && !registry.iter().any(|k| k.kind() == wanted)
+            {
+                let kinds: Vec<&str> = registry.iter().map(|k| k.kind()).collect();
+                let hint = match crate::diagnostic::nearest(wanted, &kinds) {
+                    Some(best) => format!("did you mean `{best}`?"),
+                    None => format!("the kinds are: {}", kinds.join(", ")),
+                };
+                return Err(format!("error: no stage kind `{wanted}`; {hint}"));
+            }
             for k in registry
                 .iter()
                 .filter(|k| kind.as_deref().is_none_or(|n| n == k.kind()))
@@ -418,7 +429,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 if let Some(params) = k.default_params().as_object().filter(|p| !p.is_empty()) {
                     outln!("  params (defaults):");
                     for (name, value) in params {
-                        outln!("    {name} = {value}");
+                        outln!("    {name} = {}", crate::pipeline::shown(value));
                     }
                 }
                 outln!();

@@ -20,9 +20,13 @@ pub fn export(
     out: &Path,
 ) -> Result<String, String> {
     let ids = column::<StringArray>(table, "object_id").map_err(|e| e.to_string())?;
-    let views = table
-        .column_by_name("view")
-        .and_then(|c| c.as_any().downcast_ref::<UInt32Array>());
+    // Per-view tables (scans, partials) have a `view` column; reconstructions one row per
+    // view count (`views`). `--view` picks the row in either.
+    let (counts, label) = match table.column_by_name("view") {
+        Some(c) => (Some(c), "view"),
+        None => (table.column_by_name("views"), "view count"),
+    };
+    let counts = counts.and_then(|c| c.as_any().downcast_ref::<UInt32Array>());
     let rows: Vec<usize> = (0..table.num_rows())
         .filter(|&r| ids.value(r) == object)
         .collect();
@@ -33,16 +37,27 @@ pub fn export(
             some.join(", ")
         ));
     }
-    let row = match (views, view) {
-        (Some(v), Some(want)) => *rows
-            .iter()
-            .find(|&&r| v.value(r) == want)
-            .ok_or_else(|| format!("object `{object}` has no view {want}"))?,
-        (Some(_), None) if rows.len() > 1 => {
+    let listed = |v: &UInt32Array| {
+        let all: Vec<String> = rows.iter().map(|&r| v.value(r).to_string()).collect();
+        all.join(", ")
+    };
+    let row = match (counts, view) {
+        (Some(v), Some(want)) => *rows.iter().find(|&&r| v.value(r) == want).ok_or_else(|| {
+            format!(
+                "object `{object}` has no {label} {want} in this output (it has {})",
+                listed(v)
+            )
+        })?,
+        (Some(v), None) if rows.len() > 1 => {
             return Err(format!(
-                "this output has {} views of `{object}`: pick one with --view N",
-                rows.len()
+                "this output has `{object}` at {label}s {}: pick one with --view N",
+                listed(v)
             ));
+        }
+        (None, Some(_)) => {
+            return Err(
+                "this output has one row per object, not per view: leave out --view".to_string(),
+            );
         }
         _ => rows[0],
     };

@@ -6,6 +6,7 @@ pub mod cache;
 pub mod cli;
 pub mod diagnostic;
 pub mod export;
+mod file_index;
 mod output;
 pub mod pipeline;
 pub mod progress;

@@ -113,6 +113,33 @@ pub struct PlannedStage {
     pub stage: Arc<dyn DynStage>,
 }
 
+/// A param value as a person wrote it: an `f32` param holding 0.4 is stored as the f64
+/// 0.4000000059604645, and is shown as 0.4.
+pub fn shown(value: &serde_json::Value) -> String {
+    fn tidy(value: &serde_json::Value) -> serde_json::Value {
+        match value {
+            serde_json::Value::Number(n) if n.is_f64() => {
+                let x = n.as_f64().unwrap_or(f64::NAN);
+                let short = (x as f32) as f64 == x;
+                let x = if short {
+                    (x as f32).to_string().parse().unwrap_or(x)
+                } else {
+                    x
+                };
+                serde_json::Number::from_f64(x).map_or(value.clone(), serde_json::Value::Number)
+            }
+            serde_json::Value::Array(items) => items.iter().map(tidy).collect(),
+            serde_json::Value::Object(map) => map
+                .iter()
+                .map(|(k, v)| (k.clone(), tidy(v)))
+                .collect::<serde_json::Map<_, _>>()
+                .into(),
+            other => other.clone(),
+        }
+    }
+    tidy(value).to_string()
+}
+
 /// A pipeline with one variant applied, its stages in dependency order.
 #[derive(Clone)]
 pub struct Plan {
@@ -451,14 +478,16 @@ impl PipelineFile {
 
     /// Checks the whole file (every variant included) against `registry`.
     pub fn check(&self, registry: &Registry) -> Result<(), Errors> {
-        let mut errors = match self.plan(registry, None) {
+        let base = self.plan(registry, None);
+        let mut errors = match &base {
             Ok(_) => Vec::new(),
-            Err(e) => e.0,
+            Err(e) => e.0.clone(),
         };
-        if errors.is_empty() {
+        if let Ok(base) = &base {
             for v in &self.variants {
-                if let Err(e) = self.plan(registry, Some(&v.name)) {
-                    errors.extend(e.0);
+                match self.plan(registry, Some(&v.name)) {
+                    Ok(plan) => errors.extend(self.overrides_nothing(v, base, &plan)),
+                    Err(e) => errors.extend(e.0),
                 }
             }
         }
@@ -467,6 +496,29 @@ impl PipelineFile {
         } else {
             Err(Errors(errors))
         }
+    }
+
+    /// A variant that would run exactly the base pipeline: it has no overrides, or each
+    /// sets a param to the value the base already has.
+    fn overrides_nothing(&self, v: &VariantDecl, base: &Plan, plan: &Plan) -> Option<Diagnostic> {
+        let params = |p: &Plan| -> Vec<serde_json::Value> {
+            p.stages.iter().map(|s| s.params.clone()).collect()
+        };
+        if params(base) != params(plan) {
+            return None;
+        }
+        let message = if v.overrides.is_empty() {
+            format!("variant `{}` overrides nothing", v.name)
+        } else {
+            format!(
+                "variant `{}` sets only values the base pipeline already has, so it would run exactly the base",
+                v.name
+            )
+        };
+        Some(
+            self.diag(v.name_span.clone(), message)
+                .help("give it a \"stage.param\" = value that differs from the base, or remove it"),
+        )
     }
 
     /// Resolves the base pipeline or one variant into a runnable plan.
@@ -781,4 +833,16 @@ fn valid_name(s: &str) -> bool {
     !s.is_empty()
         && s.chars()
             .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn f32_params_are_shown_as_written() {
+        let stored = serde_json::json!({"threshold": 0.4f32 as f64, "views": [1, 2], "m": 0.1});
+        assert_eq!(
+            super::shown(&stored),
+            r#"{"m":0.1,"threshold":0.4,"views":[1,2]}"#
+        );
+    }
 }

@@ -88,8 +88,15 @@ fn param_changes(old: &serde_json::Value, new: &serde_json::Value) -> Vec<String
     for (k, v) in new {
         match old.get(k) {
             Some(o) if o == v => {}
-            Some(o) => changes.push(format!("param `{k}` changed from {o} to {v}")),
-            None => changes.push(format!("param `{k}` is new ({v})")),
+            Some(o) => changes.push(format!(
+                "param `{k}` changed from {} to {}",
+                crate::pipeline::shown(o),
+                crate::pipeline::shown(v)
+            )),
+            None => changes.push(format!(
+                "param `{k}` is new ({})",
+                crate::pipeline::shown(v)
+            )),
         }
     }
     for k in old.keys().filter(|k| !new.contains_key(*k)) {
@@ -98,9 +105,13 @@ fn param_changes(old: &serde_json::Value, new: &serde_json::Value) -> Vec<String
     changes
 }
 
-/// blake3 over the paths (relative to the pipeline folder) and contents of the files a
-/// stage declares it reads.
-pub fn external_hash(plan: &Plan, stage: &PlannedStage) -> Result<Option<String>, String> {
+/// blake3 over the paths (relative to the pipeline folder) and content hashes of the files
+/// a stage declares it reads; the content hashes come from the cache's stat-keyed memo.
+pub fn external_hash(
+    plan: &Plan,
+    stage: &PlannedStage,
+    cache: &Cache,
+) -> Result<Option<String>, String> {
     let files: Vec<PathBuf> = stage
         .stage
         .external_files(&stage.params, &plan.base_dir)
@@ -115,11 +126,12 @@ pub fn external_hash(plan: &Plan, stage: &PlannedStage) -> Result<Option<String>
             .unwrap_or(f)
             .to_string_lossy()
             .into_owned();
-        let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+        let content = cache
+            .hash_file(f)
+            .map_err(|e| format!("{}: {e}", f.display()))?;
         hasher.update(&(name.len() as u64).to_le_bytes());
         hasher.update(name.as_bytes());
-        hasher.update(&(bytes.len() as u64).to_le_bytes());
-        hasher.update(&bytes);
+        hasher.update(content.as_bytes());
     }
     Ok(Some(hasher.finalize().to_hex().to_string()))
 }
@@ -162,9 +174,17 @@ pub enum RunError {
 
 enum Outcome {
     Done(Box<Manifest>, StageReport),
-    CorruptInput { upstream: usize, message: String },
+    CorruptInput {
+        upstream: usize,
+        message: String,
+    },
     Failed(String),
-    Cancelled,
+    /// The stage itself stopped (cancelled or failed) after its key was known: its
+    /// checkpoints may let the next run resume it.
+    Interrupted {
+        key: String,
+        error: StageError,
+    },
 }
 
 /// The name each input has in keys and manifests: its slot, or `slot[i]` for the i-th
@@ -206,6 +226,7 @@ fn key_parts(
     plan: &Plan,
     stage: &PlannedStage,
     upstream: &Upstream,
+    cache: &Cache,
 ) -> Result<Option<(KeyParts, BTreeMap<String, InputRef>)>, String> {
     let mut inputs = BTreeMap::new();
     let mut refs = BTreeMap::new();
@@ -235,7 +256,7 @@ fn key_parts(
         params: stage.params.clone(),
         seed: plan.seed,
         inputs,
-        external: external_hash(plan, stage)?,
+        external: external_hash(plan, stage, cache)?,
         backend: stage.stage.backend().map(str::to_string),
     };
     Ok(Some((parts, refs)))
@@ -283,7 +304,7 @@ fn execute(
     cancel: &AtomicBool,
 ) -> Outcome {
     let stage = &plan.stages[index];
-    let (parts, refs) = match key_parts(plan, stage, upstream) {
+    let (parts, refs) = match key_parts(plan, stage, upstream, cache) {
         Ok(Some(p)) => p,
         Ok(None) => unreachable!("a stage starts only after its inputs"),
         Err(e) => return Outcome::Failed(e),
@@ -364,8 +385,7 @@ fn execute(
     };
     let outputs = match result {
         Ok(o) => o,
-        Err(StageError::Cancelled) => return Outcome::Cancelled,
-        Err(StageError::Failed(message)) => return Outcome::Failed(message),
+        Err(error) => return Outcome::Interrupted { key, error },
     };
     drop(sink);
     let seconds = started.elapsed().as_secs_f64();
@@ -457,6 +477,7 @@ pub fn run(
     let mut retries = vec![0; n];
     let mut failure: Option<(String, String)> = None;
     let mut cancelled = false;
+    let mut interrupted = Vec::new();
 
     std::thread::scope(|scope| {
         let (tx, rx) = mpsc::channel::<(usize, Outcome)>();
@@ -521,9 +542,15 @@ pub fn run(
                     status[i] = Status::Failed;
                     failure.get_or_insert((plan.stages[i].name.clone(), message));
                 }
-                Outcome::Cancelled => {
+                Outcome::Interrupted { key, error } => {
                     status[i] = Status::Failed;
-                    cancelled = true;
+                    interrupted.push((plan.stages[i].name.clone(), key));
+                    match error {
+                        StageError::Cancelled => cancelled = true,
+                        StageError::Failed(message) => {
+                            failure.get_or_insert((plan.stages[i].name.clone(), message));
+                        }
+                    }
                 }
             }
         }
@@ -555,6 +582,7 @@ pub fn run(
             })
             .collect(),
     };
+    cache.save_file_index();
     // Even a failed or cancelled run records what it finished (and keeps what the
     // previous run recorded for the rest), so `gc` keeps the results it says are cached.
     let recorded = |name: &str| {
@@ -576,6 +604,7 @@ pub fn run(
         variant: plan.variant_label().to_string(),
         file: record_file(plan),
         stages,
+        interrupted,
     });
     if let Some((stage, message)) = failure {
         return Err(RunError::Stage {
@@ -612,7 +641,7 @@ fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
             seconds: 0.0,
             summary: Vec::new(),
         };
-        match key_parts(plan, stage, &upstream_of(stage, &manifests)) {
+        match key_parts(plan, stage, &upstream_of(stage, &manifests), cache) {
             Ok(Some((parts, _))) => {
                 let key = parts.key();
                 match cache.manifest(&key).filter(|m| cache.outputs_present(m)) {

@@ -226,10 +226,9 @@ fn corrupt_and_truncated_artifacts_are_detected_and_recomputed() {
     assert_eq!(p.run(&["verify"]).code, 0);
 }
 
-#[test]
-fn kill_9_mid_run_leaves_a_consistent_cache_and_resumes() {
-    let p = Project::new();
-    // Slow enough that the kill lands while scans are being computed.
+/// Starts a run slow enough that a signal lands while `scans` computes, and returns it
+/// once that stage is under way.
+fn run_until_scans_start(p: &Project) -> std::process::Child {
     p.write(
         "p.toml",
         &SMALL
@@ -244,24 +243,59 @@ fn kill_9_mid_run_leaves_a_consistent_cache_and_resumes() {
         .unwrap();
     let stderr = child.stderr.take().unwrap();
     let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stderr));
-    // Wait until a stage has finished and the scans are under way, then kill -9.
     while let Some(Ok(line)) = lines.next() {
         if line.starts_with("[scans] running") {
             break;
         }
     }
+    // Keep draining stderr so the child never blocks on a full pipe.
+    std::thread::spawn(move || lines.for_each(drop));
     std::thread::sleep(std::time::Duration::from_millis(150));
-    child.kill().unwrap();
-    child.wait().unwrap();
+    child
+}
+
+/// After an interruption the cache verifies, and a rerun computes the interrupted stage
+/// again but not the one that had finished.
+fn assert_resumes_where_it_stopped(p: &Project) {
     assert_eq!(
         p.run(&["verify"]).code,
         0,
-        "cache must be consistent after kill -9"
+        "cache must be consistent after an interruption"
     );
     let resumed = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(resumed.code, 0, "{}", resumed.stderr);
     assert_eq!(resumed.state("objects"), "cached");
+    assert_eq!(
+        resumed.state("scans"),
+        "executed",
+        "the signal landed after scans"
+    );
     assert_eq!(p.run(&["verify"]).code, 0);
+}
+
+#[test]
+fn kill_9_mid_run_leaves_a_consistent_cache_and_resumes() {
+    let p = Project::new();
+    let mut child = run_until_scans_start(&p);
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert_resumes_where_it_stopped(&p);
+}
+
+#[test]
+fn sigterm_stops_a_run_like_ctrl_c() {
+    let p = Project::new();
+    let mut child = run_until_scans_start(&p);
+    let pid = child.id().to_string();
+    let sent = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let status = child.wait().unwrap();
+    // Handled, not killed by the signal: the process exits with an error code of its own.
+    assert!(status.code().is_some_and(|c| c != 0), "{status:?}");
+    assert_resumes_where_it_stopped(&p);
 }
 
 #[test]

@@ -95,6 +95,48 @@ fn export_writes_meshes_binvox_and_depth_png() {
 }
 
 #[test]
+fn export_of_a_reconstruction_picks_the_view_count_or_names_those_there_are() {
+    let p = Project::new();
+    let with_reconstruction = format!(
+        "{SMALL}\n[stage.partial_input]\nkind = \"partial_input\"\nin = {{ partials = \"partials\", split = \"split\" }}\nviews = [1, 2]\nsubset = [\"train\", \"test\", \"unseen\"]\n"
+    );
+    p.write("p.toml", &with_reconstruction);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let object = "brake_clutch_coupling/brake_disc_000";
+    let export = |extra: &[&str]| {
+        let mut args = vec![
+            "export",
+            "p.toml",
+            "partial_input",
+            "--object",
+            object,
+            "--out",
+            "r.binvox",
+        ];
+        args.extend(extra);
+        p.run(&args)
+    };
+    let two = export(&["--view", "2"]);
+    assert_eq!(two.code, 0, "{}", two.stderr);
+    let one = export(&["--view", "1"]);
+    assert_eq!(one.code, 0, "{}", one.stderr);
+    assert_ne!(one.stdout, two.stdout, "both wrote the same row");
+    let missing = export(&["--view", "99"]);
+    assert_ne!(missing.code, 0);
+    assert!(
+        missing.stderr.contains("no view count 99") && missing.stderr.contains("1, 2"),
+        "{}",
+        missing.stderr
+    );
+    let unpicked = export(&[]);
+    assert!(
+        unpicked.stderr.contains("pick one with --view"),
+        "{}",
+        unpicked.stderr
+    );
+}
+
+#[test]
 fn kinds_lists_params_with_defaults() {
     let p = Project::new();
     let r = p.run(&["kinds", "scans"]);
@@ -102,6 +144,13 @@ fn kinds_lists_params_with_defaults() {
         r.stdout.contains("distance_m = 1.6") && r.stdout.contains("in  objects"),
         "{}",
         r.stdout
+    );
+    let typo = p.run(&["kinds", "scan"]);
+    assert_ne!(typo.code, 0);
+    assert!(
+        typo.stderr.contains("did you mean `scans`"),
+        "{}",
+        typo.stderr
     );
 }
 

@@ -36,6 +36,14 @@ fn mistyped_param_names_the_key_and_the_default() {
     assert!(e.contains("the default is 8"), "{e}");
     let e = check_error(&SMALL.replace("views = 2", "views = 0"));
     assert!(e.contains("needs at least one view"), "{e}");
+    // In the user's words, not Rust's.
+    let e = check_error(&SMALL.replace("views = 2", "views = 2.5"));
+    assert!(e.contains("expected a non-negative integer"), "{e}");
+    let e = check_error(&SMALL.replace("size = 16", "size = 16\nbox = \"fitted\""));
+    assert!(
+        e.contains("unknown value `fitted`, expected one of `fixed`, `fit`, `observed`"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -108,6 +116,23 @@ fn variant_that_overrides_nothing() {
         "{}",
         r.stderr
     );
+}
+
+#[test]
+fn variants_that_would_run_the_base_are_reported() {
+    let e = check_error(&format!("{SMALL}\n[variant.empty]\n"));
+    assert!(e.contains("variant `empty` overrides nothing"), "{e}");
+    // SMALL's scans already take 2 views: this variant changes nothing.
+    let e = check_error(&format!("{SMALL}\n[variant.same]\n\"scans.views\" = 2\n"));
+    assert!(
+        e.contains("variant `same` sets only values the base"),
+        "{e}"
+    );
+    // Writing a default explicitly changes nothing either.
+    let e = check_error(&format!(
+        "{SMALL}\n[variant.default]\n\"voxels.margin\" = 0.05\n"
+    ));
+    assert!(e.contains("variant `default` sets only values"), "{e}");
 }
 
 #[test]

@@ -347,3 +347,159 @@ fn a_panicking_stage_fails_alone_and_releases_its_lock() {
         );
     }
 }
+
+/// A stage kind that leaves a checkpoint behind and fails when its params say so.
+struct Checkpointing;
+
+#[derive(serde::Deserialize, serde::Serialize, Clone, Default, Debug)]
+#[serde(default, deny_unknown_fields)]
+struct CheckpointingParams {
+    fail: bool,
+    epochs: u32,
+}
+
+impl Stage for Checkpointing {
+    type Params = CheckpointingParams;
+    const KIND: &'static str = "test.checkpointing";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Writes a checkpoint, then fails or finishes.";
+    const INPUTS: &'static [Slot] = &[];
+    const OUTPUTS: &'static [Slot] = &[Slot::new("out", "nothing")];
+
+    fn validate(&self, _: &Self::Params) -> Result<(), ParamError> {
+        Ok(())
+    }
+
+    fn run(&self, p: &Self::Params, _: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
+        let dir = ctx.checkpoints().expect("the engine gives checkpoints");
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join("epoch"), p.epochs.to_string()).unwrap();
+        if p.fail {
+            return Err(StageError::Failed("out of patience".into()));
+        }
+        let epochs = volgrasp::api::arrow_array::UInt32Array::from(vec![p.epochs]);
+        let table = volgrasp::api::TableBuilder::new()
+            .column("epochs", epochs)
+            .build()?;
+        Ok(Outputs::new().with("out", table))
+    }
+}
+
+#[test]
+fn gc_keeps_the_checkpoints_a_rerun_can_resume_and_removes_abandoned_ones() {
+    let p = Project::new();
+    let registry = Registry::builtin().with(Checkpointing);
+    let cache = Cache::open(&p.path("cache")).unwrap();
+    let cancel = AtomicBool::new(false);
+    let run_with = |params: &str| {
+        let path = p.write(
+            "p.toml",
+            &format!("[stage.train]\nkind = \"test.checkpointing\"\n{params}\n"),
+        );
+        let plan = PipelineFile::load(&path)
+            .unwrap()
+            .plan(&registry, None)
+            .unwrap();
+        run::run(&plan, &cache, 1, &Reporter::new(), &cancel)
+    };
+    let checkpoints = || {
+        std::fs::read_dir(p.path("cache/checkpoints"))
+            .unwrap()
+            .count()
+    };
+
+    assert!(run_with("fail = true\nepochs = 3").is_err());
+    assert_eq!(checkpoints(), 1);
+    let kept = cache.gc(false).unwrap();
+    assert!(kept.checkpoints.is_empty(), "{kept:?}");
+    assert_eq!(
+        checkpoints(),
+        1,
+        "gc removed the checkpoint of an interrupted stage"
+    );
+
+    // The stage's params move on and it finishes: the first checkpoint is abandoned.
+    run_with("epochs = 4").unwrap();
+    assert_eq!(
+        checkpoints(),
+        1,
+        "a finished stage's own checkpoints are removed at once"
+    );
+    let removed = cache.gc(false).unwrap();
+    assert_eq!(removed.checkpoints.len(), 1, "{removed:?}");
+    assert_eq!(checkpoints(), 0);
+}
+
+#[test]
+fn voxels_fills_an_open_mesh_without_leaking_and_names_what_cannot_be_scored() {
+    let p = Project::new();
+    p.write(
+        "p.toml",
+        "[stage.objects]\nkind = \"objects\"\nsource = { dir = \"meshes\" }\n\
+         [stage.voxels]\nkind = \"voxels\"\nin = { objects = \"objects\" }\nsize = 16\nbox = \"fixed\"\nextent_m = 0.2\n",
+    );
+    // A 10 cm box without its top face (two triangles fewer than a closed box).
+    let corners = (0..8)
+        .map(|i| {
+            let c = |bit: usize| if i & bit == 0 { -0.05 } else { 0.05 };
+            format!("v {} {} {}\n", c(1), c(2), c(4))
+        })
+        .collect::<String>();
+    let faces = "f 1 3 4\nf 1 4 2\nf 1 2 6\nf 1 6 5\nf 1 5 7\nf 1 7 3\nf 2 4 8\nf 2 8 6\nf 3 7 8\nf 3 8 4\n";
+    p.write("meshes/boxes/open_box.obj", &format!("{corners}{faces}"));
+    // A closed sliver thinner than a voxel: no voxel centre lies inside it.
+    let sliver =
+        "v 0 0 0\nv 0.05 0 0\nv 0 0.05 0\nv 0 0 0.001\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n";
+    p.write("meshes/plates/sliver.obj", sliver);
+    let r = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stderr.contains("open surfaces") && r.stderr.contains("open_box"),
+        "{}",
+        r.stderr
+    );
+    assert!(
+        r.stderr.contains("almost no solid") && r.stderr.contains("sliver"),
+        "{}",
+        r.stderr
+    );
+    let show = p.run(&["show", "p.toml", "voxels", "--format", "json"]);
+    let rows: serde_json::Value = serde_json::from_str(&show.stdout).unwrap();
+    let open_box = rows
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["object_id"].as_str().unwrap().contains("open_box"))
+        .unwrap();
+    // 8³ voxels of 1.25 cm: exactly the box, not columns run out to the top of the grid.
+    assert_eq!(open_box["occupied"], 512, "{open_box}");
+}
+
+#[test]
+fn a_mesh_in_the_wrong_units_is_named_by_the_scans() {
+    let p = Project::new();
+    p.write(
+        "p.toml",
+        "[stage.objects]\nkind = \"objects\"\nsource = { dir = \"meshes\" }\n\
+         [stage.scans]\nkind = \"scans\"\nin = { objects = \"objects\" }\nviews = 1\nresolution = [32, 32]\n",
+    );
+    let tetrahedron = |s: &str| {
+        format!("v 0 0 0\nv {s} 0 0\nv 0 {s} 0\nv 0 0 {s}\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    };
+    p.write("meshes/parts/metre.obj", &tetrahedron("1.5"));
+    p.write("meshes/parts/millimetres.obj", &tetrahedron("0.004"));
+    p.write("meshes/parts/right.obj", &tetrahedron("0.1"));
+    let r = p.run(&["run", "p.toml"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stderr.contains("larger than the camera's frame") && r.stderr.contains("parts/metre ("),
+        "{}",
+        r.stderr
+    );
+    assert!(
+        r.stderr.contains("fewer than 4 pixels") && r.stderr.contains("parts/millimetres ("),
+        "{}",
+        r.stderr
+    );
+    assert!(!r.stderr.contains("parts/right ("), "{}", r.stderr);
+}

@@ -423,23 +423,17 @@ pub fn load(root: &Path, strict: bool) -> Result<Dataset, FormatError> {
 mod tests {
     use super::*;
 
-    /// The official sample, found through VOLGRASP_AFFORDPOSE_SAMPLE (its licence forbids
-    /// copying it into the project).
-    fn sample() -> Option<PathBuf> {
-        match std::env::var_os("VOLGRASP_AFFORDPOSE_SAMPLE") {
-            Some(dir) => Some(PathBuf::from(dir)),
-            None => {
-                eprintln!(
-                    "skipped: set VOLGRASP_AFFORDPOSE_SAMPLE to the affordpose-sample folder to test the loader on the official sample"
-                );
-                None
-            }
-        }
-    }
-
+    /// On the official sample, found through VOLGRASP_AFFORDPOSE_SAMPLE (its licence
+    /// forbids copying it into the project). Ignored unless asked for: `.ci/run` runs it
+    /// with `--ignored` wherever the sample is, so it can fail there rather than pass
+    /// without reading anything.
     #[test]
+    #[ignore = "needs the official AffordPose sample: set VOLGRASP_AFFORDPOSE_SAMPLE and run with --ignored"]
     fn reads_the_official_sample() {
-        let Some(dir) = sample() else { return };
+        let dir = PathBuf::from(
+            std::env::var_os("VOLGRASP_AFFORDPOSE_SAMPLE")
+                .expect("VOLGRASP_AFFORDPOSE_SAMPLE names the affordpose-sample folder"),
+        );
         let dataset = load(&dir, true).unwrap();
         assert_eq!(dataset.interactions.len(), 1);
         let i = &dataset.interactions[0];

@@ -206,8 +206,29 @@ fn typed<P: DeserializeOwned>(raw: serde_json::Value) -> Result<P, ParamError> {
     serde_path_to_error::deserialize(raw).map_err(|err| {
         let path = err.path().to_string();
         let path = if path == "." { String::new() } else { path };
-        ParamError::new(path, err.into_inner().to_string())
+        ParamError::new(path, plain_words(&err.into_inner().to_string()))
     })
+}
+
+/// serde's message in a user's words: Rust type names become what they mean, and enum
+/// "variants" (a word pipeline files use for something else) become values.
+fn plain_words(message: &str) -> String {
+    let mut out = message.replace("unknown variant", "unknown value");
+    for (rust, plain) in [
+        ("expected usize", "expected a non-negative integer"),
+        ("expected u64", "expected a non-negative integer"),
+        ("expected u32", "expected a non-negative integer"),
+        ("expected u8", "expected an integer from 0 to 255"),
+        ("expected i64", "expected an integer"),
+        ("expected f64", "expected a number"),
+        ("expected f32", "expected a number"),
+        ("expected a boolean", "expected true or false"),
+        ("expected a sequence", "expected a list"),
+        ("expected a map", "expected a table"),
+    ] {
+        out = out.replace(rust, plain);
+    }
+    out
 }
 
 /// Limits that keep a param from asking for more than the machine has: a stage checks

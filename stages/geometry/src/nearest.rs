@@ -270,10 +270,26 @@ mod tests {
                 .collect();
             queries.push(cloud[n - 1]);
             let mut found = vec![(0, 0.0); queries.len()];
-            index.nearest_each(&queries, &mut found);
-            let mut portable = found.clone();
-            index.nearest_each_portable(&queries, &mut portable);
-            assert_eq!(found, portable);
+            index.nearest_each_portable(&queries, &mut found);
+            // Every compiled path this CPU can run gives the portable path's answers.
+            let mut dispatched = found.clone();
+            index.nearest_each(&queries, &mut dispatched);
+            assert_eq!(found, dispatched);
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    let mut avx2 = found.clone();
+                    // SAFETY: the CPU has AVX2, just checked.
+                    unsafe { index.nearest_each_avx2(&queries, &mut avx2) };
+                    assert_eq!(found, avx2, "avx2");
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    let mut avx512 = found.clone();
+                    // SAFETY: the CPU has AVX-512F, just checked.
+                    unsafe { index.nearest_each_avx512(&queries, &mut avx512) };
+                    assert_eq!(found, avx512, "avx512");
+                }
+            }
             for (q, &(i, d)) in queries.iter().zip(&found) {
                 let brute = cloud
                     .iter()

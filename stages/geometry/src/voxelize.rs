@@ -1,7 +1,7 @@
 //! Solid voxelization of closed meshes, and occupancy of point clouds.
 
 use crate::grid::{GridSpec, VoxelGrid};
-use crate::mesh::{Mesh, Vec3};
+use crate::mesh::{Mesh, Vec3, cross, sub};
 
 /// Twice the signed area of (a, b, p), evaluated with the endpoints in a canonical order
 /// so that two triangles sharing an edge get exactly opposite values: no column that
@@ -23,11 +23,21 @@ fn owns_edge(a: [f64; 2], b: [f64; 2]) -> bool {
     dy < 0.0 || (dy == 0.0 && dx < 0.0)
 }
 
+/// Above this many triangle evaluations the leaking columns of an open mesh are not given
+/// the generalized winding number (about a second of work) but cut at their last crossing.
+const WINDING_NUMBER_BUDGET: usize = 400_000_000;
+
 /// The exact solid voxelization of `mesh` on `spec`: a voxel is occupied when its centre
 /// is inside the surface by the nonzero winding rule. For each column of voxel centres
 /// along z, every triangle the column pierces adds +1 (entering, facing −z) or −1
 /// (leaving) at its height; centres with a nonzero running sum are inside. Overlapping
 /// closed parts (a bolt's head and shank) are therefore filled once, not cancelled.
+///
+/// A column whose crossings do not sum to zero went through a hole of an open mesh; run
+/// to the end, its sum would fill it to the edge of the grid. Those columns alone are
+/// decided by the generalized winding number (Jacobson et al. 2013: the solid angle the
+/// surface subtends, over 4π, inside when at least one half), which is the winding rule
+/// on a closed mesh and degrades gracefully across holes.
 pub fn solid(mesh: &Mesh, spec: &GridSpec) -> VoxelGrid {
     let m = spec.size;
     let mut crossings: Vec<Vec<(f64, i32)>> = vec![Vec::new(); m * m];
@@ -67,16 +77,24 @@ pub fn solid(mesh: &Mesh, spec: &GridSpec) -> VoxelGrid {
         }
     }
     let mut grid = VoxelGrid::new(m);
+    let leaking: Vec<usize> = (0..m * m)
+        .filter(|&c| crossings[c].iter().map(|c| c.1).sum::<i32>() != 0)
+        .collect();
+    let exact_leaks = leaking.len() * m * mesh.triangles.len() <= WINDING_NUMBER_BUDGET;
     for (column, list) in crossings.iter_mut().enumerate() {
-        if list.is_empty() {
+        if list.is_empty() || (exact_leaks && leaking.binary_search(&column).is_ok()) {
             continue;
         }
         list.sort_by(|p, q| p.0.total_cmp(&q.0));
         let (x, y) = (column % m, column / m);
+        let top = list.last().map_or(0.0, |c| c.0);
         let mut next = 0;
         let mut winding = 0;
         for z in 0..m {
             let centre = z as f64 + 0.5;
+            if centre > top {
+                break; // past the last crossing only a leak can be "inside"
+            }
             while next < list.len() && list[next].0 < centre {
                 winding += list[next].1;
                 next += 1;
@@ -86,7 +104,46 @@ pub fn solid(mesh: &Mesh, spec: &GridSpec) -> VoxelGrid {
             }
         }
     }
+    if exact_leaks {
+        use rayon::prelude::*;
+        let triangles: Vec<[Vec3; 3]> = mesh
+            .triangles
+            .iter()
+            .map(|t| t.map(|i| g[i as usize]))
+            .collect();
+        let inside: Vec<(usize, usize)> = leaking
+            .par_iter()
+            .flat_map_iter(|&column| {
+                let (x, y) = (column % m, column / m);
+                let triangles = &triangles;
+                (0..m).filter_map(move |z| {
+                    let centre = [x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5];
+                    (winding_number(triangles, centre).abs() >= 0.5).then_some((column, z))
+                })
+            })
+            .collect();
+        for (column, z) in inside {
+            grid.set(column % m, column / m, z);
+        }
+    }
     grid
+}
+
+/// The generalized winding number of `triangles` at `p`: the signed solid angle they
+/// subtend (Van Oosterom and Strackee's formula), over 4π. ±1 inside a closed surface,
+/// 0 outside, and in between near a hole.
+fn winding_number(triangles: &[[Vec3; 3]], p: Vec3) -> f64 {
+    let norm = |v: Vec3| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    let dot = |a: Vec3, b: Vec3| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let mut total = 0.0;
+    for [a, b, c] in triangles {
+        let (a, b, c) = (sub(*a, p), sub(*b, p), sub(*c, p));
+        let (la, lb, lc) = (norm(a), norm(b), norm(c));
+        let numerator = dot(a, cross(b, c));
+        let denominator = la * lb * lc + dot(a, b) * lc + dot(b, c) * la + dot(c, a) * lb;
+        total += 2.0 * numerator.atan2(denominator);
+    }
+    total / (4.0 * std::f64::consts::PI)
 }
 
 /// The voxels that contain at least one of `points` (points outside the box are ignored).
@@ -151,6 +208,43 @@ mod tests {
         union.append(&placed(union.clone(), [16.0 * u, 0.0, 0.0]));
         let spec = GridSpec::centred(64, 1.0);
         assert_eq!(solid(&union, &spec).count(), 48 * 32 * 32);
+    }
+
+    /// The box without the two triangles of one face (all three corners at `z`).
+    fn open_box(z: f64) -> Mesh {
+        let mut b = cuboid([-0.25, -0.25, -0.125], [0.25, 0.25, 0.125]);
+        let vertices = b.vertices.clone();
+        b.triangles
+            .retain(|t| !t.iter().all(|&i| vertices[i as usize][2] == z));
+        b
+    }
+
+    #[test]
+    fn an_open_mesh_does_not_leak_to_the_edge_of_the_grid() {
+        let spec = GridSpec::centred(16, 1.0);
+        for z in [0.125, -0.125] {
+            let open = open_box(z);
+            assert_eq!(open.triangles.len(), 10);
+            let grid = solid(&open, &spec);
+            // The winding number is one half on the missing face and more inside: the
+            // box's own voxels, none of the 8 layers of columns above or below it.
+            assert_eq!(grid.count(), 8 * 8 * 4, "missing face at z = {z}");
+            assert!((0..16).all(|k| !grid.get(k, k, 0) && !grid.get(k, k, 15)));
+        }
+    }
+
+    #[test]
+    fn the_winding_number_is_one_inside_and_zero_outside() {
+        let b = cuboid([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]);
+        let triangles: Vec<[Vec3; 3]> = b
+            .triangles
+            .iter()
+            .map(|t| t.map(|i| b.vertices[i as usize]))
+            .collect();
+        let inside = winding_number(&triangles, [0.1, 0.2, 0.3]);
+        let outside = winding_number(&triangles, [3.0, 0.2, 0.3]);
+        assert!((inside.abs() - 1.0).abs() < 1e-9, "{inside}");
+        assert!(outside.abs() < 1e-9, "{outside}");
     }
 
     #[test]

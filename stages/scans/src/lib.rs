@@ -151,6 +151,7 @@ impl Stage for Scans {
 
     fn run(&self, p: &ScansParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
         let objects = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
+        warn_of_wrong_scale(&objects, p, ctx);
         let camera = Camera::from_fov(p.resolution[0], p.resolution[1], p.fov_deg);
         let azimuths = arc_azimuths(p.views);
         let jobs: Vec<(usize, usize)> = (0..objects.len())
@@ -179,6 +180,42 @@ impl Stage for Scans {
         Ok(Outputs::new()
             .with("views", table(&views, &objects, &camera, p)?)
             .summary(summary))
+    }
+}
+
+/// Names the objects that do not fit the camera's frame or would cover a few pixels of
+/// it: almost always a mesh in other units than metres (a 1 m part, a part in millimetres
+/// read as metres), which a fitted grid box would otherwise hide.
+fn warn_of_wrong_scale(objects: &[(String, String, Mesh)], p: &ScansParams, ctx: &Context) {
+    let frame = 2.0 * p.distance_m * (p.fov_deg.to_radians() / 2.0).tan();
+    let pixel = frame / p.resolution[0] as f64;
+    let size = |mesh: &Mesh| {
+        let (lo, hi) = mesh.bounds().unwrap_or(([0.0; 3], [0.0; 3]));
+        (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max)
+    };
+    let (mut large, mut small) = (Vec::new(), Vec::new());
+    for (id, _, mesh) in objects {
+        let s = size(mesh);
+        if s > frame {
+            large.push(format!("{id} ({s:.3} m)"));
+        } else if s < 4.0 * pixel {
+            small.push(format!("{id} ({s:.4} m)"));
+        }
+    }
+    if !large.is_empty() {
+        ctx.warn(&format!(
+            "{} objects are larger than the camera's frame ({frame:.2} m at {} m): are they in metres? Use `scale` on `objects`, or move the camera (`distance_m`, `fov_deg`): {}",
+            large.len(),
+            p.distance_m,
+            large.join(", ")
+        ));
+    }
+    if !small.is_empty() {
+        ctx.warn(&format!(
+            "{} objects span fewer than 4 pixels ({pixel:.4} m each): are they in metres (a part in millimetres needs `scale = 0.001`)? {}",
+            small.len(),
+            small.join(", ")
+        ));
     }
 }
 
