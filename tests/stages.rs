@@ -139,7 +139,7 @@ fn a_user_download_is_read_with_its_broken_files_reported() {
 const RECONSTRUCTION: &str = r#"
 [stage.objects]
 kind = "objects"
-per_category = 2
+per_category = 3
 segments = 12
 
 [stage.scans]
@@ -160,7 +160,8 @@ in = { scans = "scans", voxels = "voxels" }
 [stage.split]
 kind = "split"
 in = { objects = "objects" }
-test_fraction = 0.5
+test_fraction = 0.34
+validation_fraction = 0.5
 
 [stage.partial_input]
 kind = "partial_input"
@@ -200,9 +201,26 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
     let rows = p.run(&["show", "p.toml", "metrics", "--format", "json"]);
     let rows: serde_json::Value = serde_json::from_str(&rows.stdout).unwrap();
     let rows = rows.as_array().unwrap();
-    // 5 test + 2 unseen objects, 3 methods, view counts 1, 2, 4 (9 is more than was scanned).
-    assert_eq!(rows.len(), 7 * 3 * 3);
-    for r in rows {
+    // 5 validation + 5 test + 3 unseen objects, 3 methods, view counts 1, 2, 4 (9 is more
+    // than was scanned).
+    assert_eq!(rows.len(), 13 * 3 * 3);
+    // Washers a few millimetres thick fill almost no voxel of the fixed 1 cm grid: they
+    // cannot be scored (NaN, shown as null), and the report says they were left out.
+    let scored: Vec<&serde_json::Value> = rows.iter().filter(|r| !r["iou"].is_null()).collect();
+    assert!(
+        scored.len() >= rows.len() / 2,
+        "{} of {} scored",
+        scored.len(),
+        rows.len()
+    );
+    if scored.len() < rows.len() {
+        assert!(
+            run.stdout.contains("left out of every mean"),
+            "{}",
+            run.stdout
+        );
+    }
+    for r in &scored {
         let (iou, hr, acc) = (
             r["iou"].as_f64().unwrap(),
             r["hit_rate"].as_f64().unwrap(),
@@ -222,7 +240,15 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
     // Every row names its split, and `by_category` pools each split's categories as `all`.
     for r in rows {
         let unseen = r["category"] == "fasteners";
-        assert_eq!(r["split"], if unseen { "unseen" } else { "test" }, "{r}");
+        let split = r["split"].as_str().unwrap();
+        assert!(
+            if unseen {
+                split == "unseen"
+            } else {
+                split == "test" || split == "validation"
+            },
+            "{r}"
+        );
     }
     let means = p.run(&[
         "show",
@@ -245,7 +271,7 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
                 && m["views"] == 2
         })
         .expect("a pooled row for the R-GAN's test objects at 2 views");
-    let test_ious: Vec<f64> = rows
+    let test_ious: Vec<f64> = scored
         .iter()
         .filter(|r| r["method"] == "rgan" && r["split"] == "test" && r["views"] == 2)
         .map(|r| r["iou"].as_f64().unwrap())
@@ -264,8 +290,9 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
         run.stdout
     );
 
-    // Only the learned method has probabilities, hence a best threshold of the four.
-    for r in rows {
+    // Only the learned method has probabilities, hence a best threshold of the four,
+    // chosen on the validation objects: one per view count, whatever the split.
+    for r in &scored {
         let best = r["best_threshold"].as_f64();
         if r["method"] == "rgan" {
             assert!([0.2, 0.3, 0.4, 0.5].contains(&best.unwrap()), "{r}");
@@ -294,7 +321,7 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
     assert_eq!(rerun.state("train"), "cached");
     assert_eq!(rerun.state("rgan"), "cached");
     // Carving keeps what it never sees: it misses little of the solid.
-    let carving: Vec<f64> = rows
+    let carving: Vec<f64> = scored
         .iter()
         .filter(|r| r["method"] == "space_carving")
         .map(|r| r["hit_rate"].as_f64().unwrap())
@@ -304,11 +331,15 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
         "{carving:?}"
     );
 
-    // Views that also show their free space (the `free` grids of `partials`) train and
-    // reconstruct end to end, and only what follows the training reruns.
+    // Views that also show their free space (the `free` grids of `partials`), and the
+    // pooled observations, train and reconstruct end to end; only what follows the
+    // training reruns.
     p.write(
         "p.toml",
-        &RECONSTRUCTION.replace("max_views = 3\n", "max_views = 3\nfree_space = true\n"),
+        &RECONSTRUCTION.replace(
+            "max_views = 3\n",
+            "max_views = 3\nfree_space = true\nobservations = true\n",
+        ),
     );
     let free = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(free.code, 0, "{}", free.stderr);
@@ -317,7 +348,7 @@ fn baselines_and_metrics_follow_the_paper_definitions() {
     assert_eq!(free.state("rgan"), "executed");
     let rows = p.run(&["show", "p.toml", "metrics", "--format", "json"]);
     let rows: serde_json::Value = serde_json::from_str(&rows.stdout).unwrap();
-    assert_eq!(rows.as_array().unwrap().len(), 7 * 3 * 3);
+    assert_eq!(rows.as_array().unwrap().len(), 13 * 3 * 3);
 
     // A list where one table is expected is an error naming the slot.
     p.write(

@@ -1,5 +1,5 @@
-//! The `split` stage: a seeded train/test split by object, with whole categories that can
-//! be held out as unseen.
+//! The `split` stage: a seeded train/validation/test split by object, with whole
+//! categories that can be held out as unseen.
 
 use std::collections::BTreeMap;
 
@@ -15,6 +15,10 @@ use volgrasp_api::{
 pub struct SplitParams {
     /// Fraction of each seen category's objects put in `test` (default 0.25).
     pub test_fraction: f64,
+    /// Fraction of each seen category's remaining objects put in `validation` (default
+    /// 0.2): what epochs, thresholds and other choices are made on, so that the test
+    /// objects are only ever scored.
+    pub validation_fraction: f64,
     /// Categories never trained on: all their objects are `unseen` (default: fasteners,
     /// as in the paper).
     pub unseen: Vec<String>,
@@ -24,6 +28,7 @@ impl Default for SplitParams {
     fn default() -> Self {
         SplitParams {
             test_fraction: 0.25,
+            validation_fraction: 0.2,
             unseen: vec!["fasteners".into()],
         }
     }
@@ -34,23 +39,28 @@ pub struct Split;
 impl Stage for Split {
     type Params = SplitParams;
     const KIND: &'static str = "split";
-    const VERSION: u32 = 1;
-    const DOC: &'static str = "A seeded train/test split by object within each category (round(n * test_fraction) test objects, at least one when n >= 2), and whole unseen categories.";
+    const VERSION: u32 = 2;
+    const DOC: &'static str = "A seeded split by object within each category: round(n * test_fraction) test objects (at least one when n >= 2), then round(rest * validation_fraction) validation objects (at least one when validation_fraction > 0 and two would stay to train on), the rest train; and whole unseen categories.";
     const INPUTS: &'static [Slot] = &[Slot::new(
         "objects",
         "any table with object_id and category columns",
     )];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "split",
-        "object_id, category, split (train, test or unseen)",
+        "object_id, category, split (train, validation, test or unseen)",
     )];
 
     fn validate(&self, p: &SplitParams) -> Result<(), ParamError> {
-        if !(0.0..=1.0).contains(&p.test_fraction) {
-            return Err(ParamError::new(
-                "test_fraction",
-                format!("{} is not a fraction in [0, 1]", p.test_fraction),
-            ));
+        for (name, value) in [
+            ("test_fraction", p.test_fraction),
+            ("validation_fraction", p.validation_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(ParamError::new(
+                    name,
+                    format!("{value} is not a fraction in [0, 1]"),
+                ));
+            }
         }
         Ok(())
     }
@@ -81,13 +91,25 @@ impl Stage for Split {
             if p.test_fraction > 0.0 && rows.len() >= 2 {
                 test = test.clamp(1, rows.len() - 1);
             }
+            let rest = rows.len() - test;
+            let mut validation = (rest as f64 * p.validation_fraction).round() as usize;
+            if p.validation_fraction > 0.0 && rest >= 3 {
+                validation = validation.clamp(1, rest - 2);
+            }
+            validation = validation.min(rest);
             rows.shuffle(&mut ctx.rng(&[category.as_bytes()]));
             rows[..test].iter().for_each(|&r| split[r] = "test");
+            // Test objects are drawn exactly as before validation existed, so adding a
+            // validation split never moves an object into or out of test.
+            rows[test..test + validation]
+                .iter()
+                .for_each(|&r| split[r] = "validation");
         }
         let count = |s: &str| split.iter().filter(|&&x| x == s).count();
         let summary = format!(
-            "{} train, {} test, {} unseen objects",
+            "{} train, {} validation, {} test, {} unseen objects",
             count("train"),
+            count("validation"),
             count("test"),
             count("unseen")
         );

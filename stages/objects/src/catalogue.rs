@@ -187,7 +187,9 @@ pub fn build(part: &str, rng: &mut ChaCha8Rng, segments: usize) -> Mesh {
         }
         "o_ring" => torus(u(0.035, 0.07), u(0.005, 0.009), s * 2, s / 2),
         "gasket" => {
-            let (r, hole, t) = (u(0.05, 0.08), u(0.025, 0.04), u(0.005, 0.009));
+            // At least 1.5 voxels thick at 32³ in a fitted box: a thinner gasket has
+            // no voxel centre inside it, hence an empty ground truth.
+            let (r, hole, t) = (u(0.04, 0.06), u(0.02, 0.03), u(0.008, 0.012));
             let bolt_lobes = rng.random_range(3..7) as f64;
             let lobe = r * 0.35;
             star_prism(

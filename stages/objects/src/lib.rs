@@ -91,7 +91,8 @@ pub struct MeshRow {
 impl Stage for Objects {
     type Params = ObjectsParams;
     const KIND: &'static str = "objects";
-    const VERSION: u32 = 1;
+    // 2: gaskets thick enough to fill a voxel at 32³.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Object meshes in metres: the built-in catalogue of CAD-like parts in six categories, or a folder of OBJ/STL/PLY/OFF files whose subfolder names are the categories. Junk in files (non-finite vertices, degenerate or duplicate faces) is repaired and counted.";
     const INPUTS: &'static [Slot] = &[];
     const OUTPUTS: &'static [Slot] = &[Slot::new(

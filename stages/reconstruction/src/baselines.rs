@@ -11,7 +11,7 @@ use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError
 use volgrasp_geometry::{GridSpec, VoxelGrid};
 use volgrasp_voxels::DepthView;
 
-use crate::{Reconstruction, check_views_and_subset, selected, table, view_subset};
+use crate::{Reconstruction, ViewProtocol, check_views_and_subset, selected, table, view_subset};
 
 /// Which objects and view counts a reconstruction stage produces.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -20,15 +20,20 @@ pub struct ViewsParams {
     /// Numbers of views to reconstruct from (default [1, 2, 3, 5, 8]); counts beyond the
     /// views scanned are left out.
     pub views: Vec<usize>,
-    /// Splits to reconstruct (default ["test", "unseen"]).
+    /// Splits to reconstruct (default ["validation", "test", "unseen"]: validation is
+    /// where `metrics` chooses thresholds).
     pub subset: Vec<String>,
+    /// Which of the scanned views a k-view reconstruction uses: `"spread"` (default)
+    /// over the arc or `"sequential"` neighbours.
+    pub protocol: ViewProtocol,
 }
 
 impl Default for ViewsParams {
     fn default() -> Self {
         ViewsParams {
             views: vec![1, 2, 3, 5, 8],
-            subset: vec!["test".into(), "unseen".into()],
+            subset: vec!["validation".into(), "test".into(), "unseen".into()],
+            protocol: ViewProtocol::default(),
         }
     }
 }
@@ -81,14 +86,14 @@ impl Stage for PartialInput {
             rows.sort();
             for &k in p.views.iter().filter(|&&k| k <= rows.len()) {
                 let mut grid = VoxelGrid::new(specs[id].size);
-                for i in view_subset(rows.len(), k) {
+                for i in view_subset(rows.len(), k, p.protocol) {
                     grid.union_with(&volgrasp_voxels::read_grid(partials, rows[i].1)?);
                 }
                 out.push(Reconstruction {
                     object_id: id.into(),
                     category: wanted[id].category.clone(),
                     split: wanted[id].split.clone(),
-                    method: "partial_input".into(),
+                    method: p.protocol.label("partial_input"),
                     views: k,
                     spec: specs[id],
                     grid,
@@ -107,8 +112,11 @@ impl Stage for PartialInput {
 pub struct SpaceCarvingParams {
     /// Numbers of views to carve with (default [1, 2, 3, 5, 8]).
     pub views: Vec<usize>,
-    /// Splits to reconstruct (default ["test", "unseen"]).
+    /// Splits to reconstruct (default ["validation", "test", "unseen"]: validation is
+    /// where `metrics` chooses thresholds).
     pub subset: Vec<String>,
+    /// `"spread"` (default) or `"sequential"` views, as for `partial_input`.
+    pub protocol: ViewProtocol,
     /// A voxel is free when it lies this many voxel edges in front of the observed surface
     /// (default 1.0), so surface voxels are not carved by depth noise.
     pub tolerance_voxels: f64,
@@ -120,6 +128,7 @@ impl Default for SpaceCarvingParams {
         SpaceCarvingParams {
             views: v.views,
             subset: v.subset,
+            protocol: v.protocol,
             tolerance_voxels: 1.0,
         }
     }
@@ -146,10 +155,7 @@ impl Stage for SpaceCarving {
     const OUTPUTS: &'static [Slot] = OUT;
 
     fn validate(&self, p: &SpaceCarvingParams) -> Result<(), ParamError> {
-        validate_views(&ViewsParams {
-            views: p.views.clone(),
-            subset: p.subset.clone(),
-        })?;
+        check_views_and_subset(&p.views, &p.subset)?;
         if !(p.tolerance_voxels >= 0.0) {
             return Err(ParamError::new("tolerance_voxels", "must be zero or more"));
         }
@@ -200,7 +206,7 @@ impl Stage for SpaceCarving {
                     .iter()
                     .filter(|&&k| k <= views.len())
                     .map(|&k| {
-                        let subset: Vec<&DepthView> = view_subset(views.len(), k)
+                        let subset: Vec<&DepthView> = view_subset(views.len(), k, p.protocol)
                             .into_iter()
                             .map(|i| &views[i])
                             .collect();
@@ -208,7 +214,7 @@ impl Stage for SpaceCarving {
                             object_id: id.to_string(),
                             category: wanted[*id].category.clone(),
                             split: wanted[*id].split.clone(),
-                            method: "space_carving".into(),
+                            method: p.protocol.label("space_carving"),
                             views: k,
                             spec: *spec,
                             grid: carve(spec, &subset, p.tolerance_voxels * spec.voxel),

@@ -14,6 +14,7 @@ use std::collections::BTreeMap;
 
 use arrow_array::types::Float32Type;
 use arrow_array::{BinaryArray, RecordBatch, StringArray, UInt32Array};
+use serde::{Deserialize, Serialize};
 use volgrasp_api::{Inputs, ParamError, StageError, TableBuilder, column, list_column};
 use volgrasp_geometry::{GridSpec, VoxelGrid};
 use volgrasp_voxels::GridBoxColumns;
@@ -21,11 +22,39 @@ use volgrasp_voxels::GridBoxColumns;
 pub use baselines::{PartialInput, SpaceCarving};
 pub use metrics::Metrics;
 
-/// `k` of `n` views, evenly spread: the view indices a k-view reconstruction uses.
-pub fn view_subset(n: usize, k: usize) -> Vec<usize> {
-    (0..k.min(n))
-        .map(|i| (2 * i + 1) * n / (2 * k.min(n)))
-        .collect()
+/// Which `k` of an object's scanned views a k-view reconstruction uses.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ViewProtocol {
+    /// Evenly spread over the scan's arc: each view adds a new side (favours carving).
+    #[default]
+    Spread,
+    /// `k` neighbouring views in the middle of the arc, as a camera moving along it
+    /// records them (the paper's "sequential" views): later views add less.
+    Sequential,
+}
+
+impl ViewProtocol {
+    /// The `method` label of a reconstruction made under this protocol: sequential rows
+    /// are told apart from spread ones in every table that pools methods.
+    pub fn label(self, method: &str) -> String {
+        match self {
+            ViewProtocol::Spread => method.to_string(),
+            ViewProtocol::Sequential => format!("{method}+sequential"),
+        }
+    }
+}
+
+/// `k` of `n` views under `protocol`: the view indices a k-view reconstruction uses.
+pub fn view_subset(n: usize, k: usize, protocol: ViewProtocol) -> Vec<usize> {
+    let k = k.min(n);
+    match protocol {
+        ViewProtocol::Spread => (0..k).map(|i| (2 * i + 1) * n / (2 * k)).collect(),
+        ViewProtocol::Sequential => {
+            let start = (n - k).div_ceil(2);
+            (start..start + k).collect()
+        }
+    }
 }
 
 /// One reconstructed grid.
@@ -99,15 +128,15 @@ pub fn table(rows: &[Reconstruction]) -> Result<RecordBatch, StageError> {
     }
 }
 
+/// The splits a `split` stage assigns.
+pub const SPLITS: &[&str] = &["train", "validation", "test", "unseen"];
+
 /// Refuses a `param` that names anything but the splits of a `split` stage.
 pub fn check_splits(param: &str, splits: &[String]) -> Result<(), ParamError> {
-    match splits
-        .iter()
-        .find(|s| !["train", "test", "unseen"].contains(&s.as_str()))
-    {
+    match splits.iter().find(|s| !SPLITS.contains(&s.as_str())) {
         Some(s) => Err(ParamError::new(
             param,
-            format!("`{s}` is not a split (train, test, unseen)"),
+            format!("`{s}` is not a split ({})", SPLITS.join(", ")),
         )),
         None => Ok(()),
     }
@@ -159,10 +188,22 @@ mod tests {
 
     #[test]
     fn view_subsets_spread_evenly() {
-        assert_eq!(view_subset(8, 1), vec![4]);
-        assert_eq!(view_subset(8, 2), vec![2, 6]);
-        assert_eq!(view_subset(8, 8), (0..8).collect::<Vec<_>>());
-        assert_eq!(view_subset(3, 5), vec![0, 1, 2]);
-        assert_eq!(view_subset(125, 5), vec![12, 37, 62, 87, 112]);
+        let spread = |n, k| view_subset(n, k, ViewProtocol::Spread);
+        assert_eq!(spread(8, 1), vec![4]);
+        assert_eq!(spread(8, 2), vec![2, 6]);
+        assert_eq!(spread(8, 8), (0..8).collect::<Vec<_>>());
+        assert_eq!(spread(3, 5), vec![0, 1, 2]);
+        assert_eq!(spread(125, 5), vec![12, 37, 62, 87, 112]);
+    }
+
+    #[test]
+    fn sequential_views_are_neighbours_in_the_middle_of_the_arc() {
+        let sequential = |n, k| view_subset(n, k, ViewProtocol::Sequential);
+        // One view is the same under both protocols.
+        assert_eq!(sequential(8, 1), view_subset(8, 1, ViewProtocol::Spread));
+        assert_eq!(sequential(8, 2), vec![3, 4]);
+        assert_eq!(sequential(8, 5), vec![2, 3, 4, 5, 6]);
+        assert_eq!(sequential(8, 8), (0..8).collect::<Vec<_>>());
+        assert_eq!(sequential(3, 5), vec![0, 1, 2]);
     }
 }

@@ -22,14 +22,27 @@ pub struct Scores {
     pub accuracy: f64,
 }
 
+impl Scores {
+    pub const UNDEFINED: Scores = Scores {
+        iou: f64::NAN,
+        hit_rate: f64::NAN,
+        accuracy: f64::NAN,
+    };
+}
+
+/// Whether an object can be scored at all: a ground truth of a few voxels (a thin part
+/// at a coarse grid, a mesh in the wrong units) is a data error, and a mean that counts
+/// it is carried by whichever method predicts nothing.
+pub fn scorable(truth: &VoxelGrid) -> bool {
+    truth.count() >= volgrasp_voxels::MIN_TRUTH_VOXELS
+}
+
+/// The scores of `predicted` against `truth`; NaN when both are empty (IoU of nothing
+/// against nothing is undefined, not perfect).
 pub fn scores(predicted: &VoxelGrid, truth: &VoxelGrid) -> Scores {
     let union = predicted.union_count(truth);
     if union == 0 {
-        return Scores {
-            iou: 1.0,
-            hit_rate: 1.0,
-            accuracy: 1.0,
-        }; // both empty: nothing to get wrong
+        return Scores::UNDEFINED;
     }
     let both = predicted.intersection_count(truth);
     let false_negatives = truth.count() - both;
@@ -49,8 +62,8 @@ pub struct MetricsParams {
     /// when its probability exceeds it.
     pub threshold: f32,
     /// Candidate thresholds for the separately labelled `iou_best_threshold` column: per
-    /// method and view count, the one with the highest mean IoU over the objects, as
-    /// other papers report it.
+    /// method and view count, the one with the highest mean IoU over the validation
+    /// objects, applied to every split.
     pub best_of: Vec<f32>,
     /// The view count of the summary's table in the shape of the paper's Table I (mean IoU
     /// per category and method); the largest reconstructed count when none has it.
@@ -87,8 +100,9 @@ struct Row {
 impl Stage for Metrics {
     type Params = MetricsParams;
     const KIND: &'static str = "metrics";
-    const VERSION: u32 = 3;
-    const DOC: &'static str = "IoU, hit rate and accuracy (the paper's definitions) and the volume in cm3 with its relative error, per method, object and view count, against the solid ground truth; and their means per method, category and view count. Methods with probabilities are thresholded at `threshold`, and also scored at their best threshold (labelled separately).";
+    // 4: leaves out objects too small to score; best thresholds chosen on validation.
+    const VERSION: u32 = 4;
+    const DOC: &'static str = "IoU, hit rate and accuracy (the paper's definitions) and the volume in cm3 with its relative error, per method, object and view count, against the solid ground truth; and their means per method, category and view count. Methods with probabilities are thresholded at `threshold`, and also scored at the threshold that is best on the validation objects (labelled separately). Objects whose ground truth has fewer than 8 voxels are left out of every mean, and counted.";
     const INPUTS: &'static [Slot] = &[
         Slot::many(
             "reconstructions",
@@ -103,7 +117,7 @@ impl Stage for Metrics {
         ),
         Slot::new(
             "by_category",
-            "method, split, category (`all` pools a split's), views, objects, and the means of iou, hit_rate, accuracy, volume_error, iou_best_threshold",
+            "method, split, category (`all` pools a split's), views, objects (scored), left_out (ground truth too small to score), and the means of iou, hit_rate, accuracy, volume_error, iou_best_threshold",
         ),
     ];
 
@@ -137,6 +151,7 @@ impl Stage for Metrics {
             .collect();
         let specs = volgrasp_voxels::grid_specs(truth_table)?;
         let mut rows = Vec::new();
+        let mut left_out = std::collections::BTreeSet::new();
         for table in inputs.get_all("reconstructions") {
             ctx.check_cancelled()?;
             let ids = column::<StringArray>(table, "object_id")?;
@@ -156,6 +171,9 @@ impl Stage for Metrics {
                     ))
                 })?;
                 let true_grid = volgrasp_voxels::read_grid(truth_table, t)?;
+                if !scorable(&true_grid) {
+                    left_out.insert(id.to_string());
+                }
                 let (predicted, candidate_ious) = match probabilities {
                     Some(list) => {
                         let values = list_values::<Float32Type>(list, r)?;
@@ -184,13 +202,18 @@ impl Stage for Metrics {
                     )));
                 }
                 let voxel_cm3 = specs[id].voxel_cm3();
+                let (scores, candidate_ious) = if scorable(&true_grid) {
+                    (scores(&predicted, &true_grid), candidate_ious)
+                } else {
+                    (Scores::UNDEFINED, vec![f64::NAN; candidate_ious.len()])
+                };
                 rows.push(Row {
                     method: methods.value(r).into(),
                     object_id: id.into(),
                     category: categories.value(r).into(),
                     split: splits.value(r).into(),
                     views: views.value(r),
-                    scores: scores(&predicted, &true_grid),
+                    scores,
                     volume: predicted.count() as f64 * voxel_cm3,
                     true_volume: true_grid.count() as f64 * voxel_cm3,
                     candidate_ious,
@@ -296,7 +319,19 @@ impl Stage for Metrics {
             )
             .column(
                 "objects",
-                UInt32Array::from_iter_values(groups.values().map(|g| g.len() as u32)),
+                UInt32Array::from_iter_values(
+                    groups
+                        .values()
+                        .map(|g| g.iter().filter(|r| !r.scores.iou.is_nan()).count() as u32),
+                ),
+            )
+            .column(
+                "left_out",
+                UInt32Array::from_iter_values(
+                    groups
+                        .values()
+                        .map(|g| g.iter().filter(|r| r.scores.iou.is_nan()).count() as u32),
+                ),
             )
             .column("iou", column_of(&|r| r.scores.iou))
             .column("hit_rate", column_of(&|r| r.scores.hit_rate))
@@ -308,6 +343,17 @@ impl Stage for Metrics {
         let mut outputs = Outputs::new()
             .with("per_object", per_object)
             .with("by_category", by_category);
+        if !left_out.is_empty() {
+            let ids: Vec<&str> = left_out.iter().map(String::as_str).collect();
+            let line = format!(
+                "left out of every mean: {} objects whose ground truth has fewer than {} voxels (IoU undefined): {}",
+                ids.len(),
+                volgrasp_voxels::MIN_TRUTH_VOXELS,
+                ids.join(", ")
+            );
+            ctx.warn(&line);
+            outputs = outputs.summary(line);
+        }
         for line in summary(&rows, &groups, p.table_views) {
             outputs = outputs.summary(line);
         }
@@ -345,7 +391,14 @@ fn summary(rows: &[Row], groups: &BTreeMap<GroupKey, Vec<&Row>>, table_views: u3
             splits.push(&r.split);
         }
     }
-    splits.sort_by_key(|s| (*s != "test", *s != "unseen", s.to_string()));
+    splits.sort_by_key(|s| {
+        (
+            *s != "test",
+            *s != "unseen",
+            *s != VALIDATION,
+            s.to_string(),
+        )
+    });
     let label = |method: &str, split: &str| format!("{method} ({split})");
     let width = (methods.iter())
         .flat_map(|m| splits.iter().map(|s| label(m, s).len()))
@@ -440,7 +493,9 @@ fn summary(rows: &[Row], groups: &BTreeMap<GroupKey, Vec<&Row>>, table_views: u3
 }
 
 /// For each (method, views) with probabilities, the threshold of `candidates` with the
-/// highest mean IoU, and each row's IoU there.
+/// highest mean IoU over the validation objects, and each row's IoU there. Chosen on
+/// validation alone, so that the test and unseen scores at it stay honest; without
+/// validation objects there is no best threshold (NaN).
 fn choose_best_thresholds(rows: &mut [Row], candidates: &[f32]) {
     let mut groups: BTreeMap<(String, u32), Vec<usize>> = BTreeMap::new();
     for (i, r) in rows.iter().enumerate() {
@@ -452,8 +507,16 @@ fn choose_best_thresholds(rows: &mut [Row], candidates: &[f32]) {
         }
     }
     for members in groups.values() {
+        let validation: Vec<usize> = members
+            .iter()
+            .copied()
+            .filter(|&i| rows[i].split == VALIDATION && !rows[i].scores.iou.is_nan())
+            .collect();
+        if validation.is_empty() {
+            continue;
+        }
         let total = |c: usize| {
-            members
+            validation
                 .iter()
                 .map(|&i| rows[i].candidate_ious[c])
                 .sum::<f64>()
@@ -461,12 +524,17 @@ fn choose_best_thresholds(rows: &mut [Row], candidates: &[f32]) {
         let best = (0..candidates.len())
             .max_by(|&a, &b| total(a).total_cmp(&total(b)))
             .expect("at least one candidate threshold");
+        // The threshold as written (0.2), not its f32 rounding widened (0.2000000029…).
+        let threshold: f64 = candidates[best].to_string().parse().expect("a float");
         for &i in members {
-            rows[i].best_threshold = candidates[best] as f64;
+            rows[i].best_threshold = threshold;
             rows[i].best_iou = rows[i].candidate_ious[best];
         }
     }
 }
+
+/// The split that thresholds are chosen on.
+const VALIDATION: &str = "validation";
 
 #[cfg(test)]
 mod tests {
@@ -509,6 +577,52 @@ mod tests {
     }
 
     #[test]
+    fn nothing_against_nothing_is_undefined_not_perfect() {
+        let empty = VoxelGrid::new(4);
+        assert!(scores(&empty, &empty).iou.is_nan());
+        assert!(!scorable(&empty));
+        assert!(!scorable(&grid(&[[0, 0, 0], [1, 0, 0]])));
+    }
+
+    fn row(split: &str, candidate_ious: Vec<f64>) -> Row {
+        Row {
+            method: "rgan".into(),
+            object_id: format!("{split}_{}", candidate_ious[0]),
+            category: "c".into(),
+            split: split.into(),
+            views: 2,
+            scores: Scores {
+                iou: 0.5,
+                hit_rate: 0.5,
+                accuracy: 1.0,
+            },
+            volume: 1.0,
+            true_volume: 1.0,
+            candidate_ious,
+            best_threshold: f64::NAN,
+            best_iou: f64::NAN,
+        }
+    }
+
+    #[test]
+    fn the_best_threshold_is_chosen_on_validation_objects_only() {
+        // Validation prefers the first threshold, test (were it asked) the second.
+        let mut rows = vec![
+            row("validation", vec![0.6, 0.4]),
+            row("test", vec![0.1, 0.9]),
+            row("test", vec![0.2, 0.8]),
+        ];
+        choose_best_thresholds(&mut rows, &[0.3, 0.5]);
+        assert!(rows.iter().all(|r| r.best_threshold == 0.3));
+        assert_eq!(rows[1].best_iou, 0.1);
+
+        // Without validation objects there is nothing to choose on.
+        let mut rows = vec![row("test", vec![0.1, 0.9])];
+        choose_best_thresholds(&mut rows, &[0.3, 0.5]);
+        assert!(rows[0].best_threshold.is_nan() && rows[0].best_iou.is_nan());
+    }
+
+    #[test]
     fn iou_is_hit_rate_plus_accuracy_minus_one() {
         let mut state = 12345u64;
         let mut next = || {
@@ -527,7 +641,7 @@ mod tests {
             }
             let s = scores(&a, &b);
             assert!(
-                (s.iou - (s.hit_rate + s.accuracy - 1.0)).abs() < 1e-12,
+                s.iou.is_nan() || (s.iou - (s.hit_rate + s.accuracy - 1.0)).abs() < 1e-12,
                 "{s:?}"
             );
         }

@@ -7,7 +7,7 @@ use arrow_array::{RecordBatch, StringArray, UInt32Array};
 use burn::tensor::{Device, Tensor, TensorData};
 use volgrasp_api::{StageError, column};
 use volgrasp_geometry::{GridSpec, VoxelGrid};
-use volgrasp_reconstruction::{Member, view_subset};
+use volgrasp_reconstruction::{Member, ViewProtocol, view_subset};
 use volgrasp_voxels::{grid_specs, read_grid, read_grid_column};
 
 use crate::model::Generator;
@@ -160,12 +160,12 @@ pub fn truth_tensor(batch: &[Sample], device: &Device) -> Tensor<4> {
 }
 
 /// The generator's occupancy probabilities (one m³ vector each) for `examples`, each
-/// shown `views` of its views spread evenly, in batches of at most `batch_size`. Objects
+/// shown `views` of its views chosen by `protocol`, in batches of at most `batch_size`. Objects
 /// are batched with neighbours that have as many views scanned.
 pub fn predict(
     generator: &Generator,
     examples: &[&Example],
-    views: usize,
+    (views, protocol): (usize, ViewProtocol),
     batch_size: usize,
     free_space: bool,
     device: &Device,
@@ -173,7 +173,7 @@ pub fn predict(
     let mut out = Vec::with_capacity(examples.len());
     for chunk in examples.chunks(batch_size) {
         for group in chunk.chunk_by(|a, b| a.views.len() == b.views.len()) {
-            let picked = view_subset(group[0].views.len(), views);
+            let picked = view_subset(group[0].views.len(), views, protocol);
             let batch: Vec<Sample> = group
                 .iter()
                 .map(|example| Sample {

@@ -9,7 +9,10 @@
 //!   features; or a convolutional GRU over a 4³ grid of hidden states;
 //! - decoder: five 3D (transposed) convolutions, → m/2³ with w channels;
 //! - upscaling: a transposed convolution to m³ and a convolution to one channel, whose
-//!   sigmoid is the occupancy probability.
+//!   sigmoid is the occupancy probability. With `observations` (beyond the paper) that
+//!   last convolution also sees, at full resolution, the union of the views' surfaces and
+//!   the hull they leave (every voxel no view sees empty: space carving's answer), so the
+//!   network corrects what was observed instead of redrawing it from a short code.
 //!
 //! The discriminator is six 3D convolutions, ReLU on five and a sigmoid on the last, m³ → 1.
 
@@ -62,6 +65,10 @@ pub struct NetworkConfig {
     /// the observed surface, −1 where seen empty and 0 where unseen. `false` gives the
     /// paper's surface-only views (1 and 0).
     pub free_space: bool,
+    /// Whether the output layer also sees the observations pooled over the views (the
+    /// surfaces' union and, with `free_space`, the carved hull).
+    #[serde(default)]
+    pub observations: bool,
 }
 
 impl NetworkConfig {
@@ -264,6 +271,18 @@ pub struct Decoder {
     output: Conv3d,
 }
 
+/// The observation channels the output layer sees with `NetworkConfig::observations`.
+const OBSERVATION_CHANNELS: usize = 2;
+
+/// The views [b, n, m, m, m] (+1 surface, −1 seen empty, 0 unseen) pooled over n:
+/// [b, 2, m, m, m] with the union of the surfaces and the hull (1 where no view sees
+/// empty space).
+fn observations(views: Tensor<5>) -> Tensor<5> {
+    let surface = views.clone().clamp_min(0.0).max_dim(1);
+    let seen_empty = views.neg().clamp_min(0.0).max_dim(1);
+    Tensor::cat(vec![surface, seen_empty.neg().add_scalar(1.0)], 1)
+}
+
 impl Decoder {
     /// `seed_channels` at 2³ (vector aggregators) or at 4³ (the GRU grid).
     fn new(
@@ -293,8 +312,27 @@ impl Decoder {
         let last = (channels / 2).max(1);
         // Start near the occupancy of a typical grid (σ(−2) ≈ 12 %) rather than at 50 %:
         // otherwise the first hundreds of steps only learn that most voxels are empty.
-        let mut output = conv([last, 1], 3, 1, device);
+        let extra = if c.observations {
+            OBSERVATION_CHANNELS
+        } else {
+            0
+        };
+        let mut output = conv([last + extra, 1], 3, 1, device);
         output.bias = Some(Param::from_tensor(Tensor::full([1], -2.0, device)));
+        if c.observations {
+            // Start from the carved hull: its voxel adds +4 to the −2 of the bias, so the
+            // untrained network already answers what carving does, and training learns
+            // the corrections (the hidden concavities carving cannot see).
+            let weight = output.weight.val();
+            let shape = weight.dims();
+            let mut values = weight.into_data().to_vec::<f32>().expect("f32 weights");
+            let hull_centre = ((last + 1) * 27) + 13; // [0, last + 1, 1, 1, 1]
+            values[hull_centre] = 4.0;
+            output.weight = Param::from_tensor(Tensor::from_data(
+                burn::tensor::TensorData::new(values, shape),
+                device,
+            ));
+        }
         Decoder {
             layers,
             norms,
@@ -304,14 +342,17 @@ impl Decoder {
         }
     }
 
-    /// → [b, 1, m, m, m] logits
-    fn forward(&self, x: Tensor<5>) -> Tensor<5> {
+    /// → [b, 1, m, m, m] logits; `observations` [b, 2, m, m, m] join the last layer.
+    fn forward(&self, x: Tensor<5>, observations: Option<Tensor<5>>) -> Tensor<5> {
         let mut x = x;
         for (layer, norm) in self.layers.iter().zip(&self.norms) {
             x = relu(norm.forward(layer.forward(x)));
         }
         let x = relu(self.upscale_norm.forward(self.upscale.forward(x)));
-        self.output.forward(x)
+        match observations {
+            Some(o) => self.output.forward(Tensor::cat(vec![x, o], 1)),
+            None => self.output.forward(x),
+        }
     }
 }
 
@@ -320,6 +361,8 @@ pub struct Generator {
     encoder: Encoder,
     aggregator: Aggregator,
     decoder: Decoder,
+    #[module(skip)]
+    observations: bool,
 }
 
 impl Generator {
@@ -348,12 +391,14 @@ impl Generator {
             encoder: Encoder::new(c, &mut buffers, device),
             aggregator,
             decoder: Decoder::new(c, seed_channels, at_4, &mut buffers, device),
+            observations: c.observations,
         }
     }
 
     /// Views [b, views, m, m, m] (0/1 occupancy) → occupancy logits [b, m, m, m].
     pub fn logits(&self, views: Tensor<5>) -> Tensor<4> {
         let [b, n, m, ..] = views.dims();
+        let observed = self.observations.then(|| observations(views.clone()));
         let features = self.encoder.forward(views.reshape([b * n, 1, m, m, m]));
         let features = features.reshape([b as i64, n as i64, -1]);
         let seed = match &self.aggregator {
@@ -367,7 +412,7 @@ impl Generator {
             }
             Aggregator::Gru3d(gru) => gru.forward(features),
         };
-        self.decoder.forward(seed).reshape([b, m, m, m])
+        self.decoder.forward(seed, observed).reshape([b, m, m, m])
     }
 
     /// Occupancy probabilities [b, m, m, m].
@@ -423,6 +468,7 @@ mod tests {
             hidden: 16,
             aggregation,
             free_space: true,
+            observations: false,
         }
     }
 
@@ -430,8 +476,16 @@ mod tests {
     fn shapes_hold_for_every_aggregation_and_grid_size() {
         let device = Device::flex();
         for size in [32, 64] {
-            for aggregation in [Aggregation::Lstm, Aggregation::Mean, Aggregation::Gru3d] {
-                let c = config(size, aggregation);
+            for (aggregation, observations) in [
+                (Aggregation::Lstm, false),
+                (Aggregation::Lstm, true),
+                (Aggregation::Mean, false),
+                (Aggregation::Gru3d, true),
+            ] {
+                let c = NetworkConfig {
+                    observations,
+                    ..config(size, aggregation)
+                };
                 let (g, d) = crate::init_networks(&c, 1, &device);
                 for views in [1, 3] {
                     let x = Tensor::<5>::zeros([2, views, size, size, size], &device);
@@ -441,6 +495,24 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_observations_are_the_surfaces_union_and_the_carved_hull() {
+        let device = Device::flex();
+        // Two views of a 1×1×4 line of voxels: +1 surface, −1 seen empty, 0 unseen.
+        let views = Tensor::<5>::from_data(
+            burn::tensor::TensorData::new(
+                vec![
+                    1.0f32, -1.0, 0.0, 0.0, /* second view */ 0.0, 1.0, -1.0, 0.0,
+                ],
+                [1, 2, 1, 1, 4],
+            ),
+            &device,
+        );
+        let pooled = observations(views).into_data().to_vec::<f32>().unwrap();
+        // The union of the surfaces, then the hull: voxels 1 and 2 are seen empty once.
+        assert_eq!(pooled, vec![1.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0]);
     }
 
     #[test]

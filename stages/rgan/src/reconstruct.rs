@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError};
 use volgrasp_reconstruction::baselines::ViewsParams;
 use volgrasp_reconstruction::{
-    Reconstruction, check_views_and_subset, selected, table, threshold_grid,
+    Reconstruction, ViewProtocol, check_views_and_subset, selected, table, threshold_grid,
 };
 
 use crate::compute_device;
@@ -19,6 +19,9 @@ pub struct ReconstructParams {
     pub views: Vec<usize>,
     /// Splits to reconstruct.
     pub subset: Vec<String>,
+    /// `"spread"` (default) or `"sequential"` views, as for `partial_input`; sequential
+    /// rows are labelled `METHOD+sequential`.
+    pub protocol: ViewProtocol,
     /// The `method` label of the rows (name each ablation differently).
     pub method: String,
     /// A voxel is occupied when its probability exceeds this (`metrics` may rethreshold
@@ -34,6 +37,7 @@ impl Default for ReconstructParams {
         ReconstructParams {
             views: shared.views,
             subset: shared.subset,
+            protocol: shared.protocol,
             method: "rgan".into(),
             threshold: 0.5,
             batch_size: 8,
@@ -114,7 +118,7 @@ impl Stage for Reconstruct {
                 let predicted = predict(
                     &generator,
                     &able,
-                    k,
+                    (k, p.protocol),
                     p.batch_size,
                     config.free_space,
                     &device,
@@ -124,7 +128,7 @@ impl Stage for Reconstruct {
                         object_id: e.object_id.clone(),
                         category: e.member.category.clone(),
                         split: e.member.split.clone(),
-                        method: p.method.clone(),
+                        method: p.protocol.label(&p.method),
                         views: k,
                         spec: e.spec,
                         grid: threshold_grid(&probs, e.truth.size(), p.threshold),

@@ -133,6 +133,7 @@ mod tests {
             hidden: 64,
             aggregation: Aggregation::Lstm,
             free_space: true,
+            observations: true,
         };
         let bytes = move || {
             let (g, d) = init_networks(&config, 5, &Device::flex().autodiff());

@@ -14,8 +14,8 @@ use rand::seq::SliceRandom;
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder};
-use volgrasp_reconstruction::metrics::scores;
-use volgrasp_reconstruction::{check_splits, selected, threshold_grid};
+use volgrasp_reconstruction::metrics::{scorable, scores};
+use volgrasp_reconstruction::{ViewProtocol, check_splits, selected, threshold_grid};
 
 use crate::compute_device;
 use crate::data::{Example, Sample, Symmetry, examples, predict, truth_tensor, views_tensor};
@@ -42,6 +42,10 @@ pub struct TrainParams {
     /// raised the unseen category's IoU at 5 views from 21 % to 39 % but lowered the test
     /// objects' from 52 % to 41 % (README).
     pub free_space: bool,
+    /// Beyond the paper: the output layer also sees the views pooled at full resolution,
+    /// the union of their surfaces and (with `free_space`) the hull they carve, so the
+    /// network learns corrections to what is observed. Off by default (the paper's model).
+    pub observations: bool,
     pub epochs: usize,
     pub batch_size: usize,
     /// Each batch sees a random number of views from 1 to this, in random order, so one
@@ -66,8 +70,10 @@ pub struct TrainParams {
     pub augment: bool,
     /// Splits to train on.
     pub train_on: Vec<String>,
-    /// Splits whose IoU (at `max_views` views, threshold 0.5) the log reports after each
-    /// epoch. It is only watched: nothing is selected by it.
+    /// Splits whose IoU (at `max_views` views, threshold 0.5) is measured after each epoch;
+    /// the generator of the epoch where it is highest is the one kept (the last epoch's
+    /// when these splits have no objects). Never the test objects: what is chosen on them
+    /// is no longer a test.
     pub validate_on: Vec<String>,
 }
 
@@ -79,6 +85,7 @@ impl Default for TrainParams {
             hidden: 512,
             aggregation: Aggregation::Lstm,
             free_space: false,
+            observations: false,
             epochs: 40,
             batch_size: 8,
             max_views: 5,
@@ -89,7 +96,7 @@ impl Default for TrainParams {
             occupied_weight: 2.0,
             augment: true,
             train_on: vec!["train".into()],
-            validate_on: vec!["test".into()],
+            validate_on: vec!["validation".into()],
         }
     }
 }
@@ -103,6 +110,7 @@ impl TrainParams {
             hidden: self.hidden,
             aggregation: self.aggregation,
             free_space: self.free_space,
+            observations: self.observations,
         }
     }
 }
@@ -122,7 +130,10 @@ pub struct EpochLog {
 
 pub struct Trained {
     pub config: NetworkConfig,
+    /// The generator of the best validation epoch (the last without validation objects).
     pub generator: Generator,
+    /// The epoch `generator` comes from.
+    pub kept_epoch: u32,
     pub discriminator: Option<Discriminator>,
     pub log: Vec<EpochLog>,
 }
@@ -132,8 +143,10 @@ pub struct RganTrain;
 impl Stage for RganTrain {
     type Params = TrainParams;
     const KIND: &'static str = "rgan.train";
-    const VERSION: u32 = 2;
-    const DOC: &'static str = "Trains the R-GAN (or, by `aggregation`, its mean-pooling ablation or the 3D-R2N2 baseline) on the training objects' partial views: weighted BCE plus the adversarial term of eq. (4), Adam, 1..max_views views per batch; checkpoints after each epoch so an interrupted training resumes.";
+    // 3: keeps the generator of the best validation epoch. 4: the observation channels'
+    // output weights start from the carved hull.
+    const VERSION: u32 = 4;
+    const DOC: &'static str = "Trains the R-GAN (or, by `aggregation`, its mean-pooling ablation or the 3D-R2N2 baseline) on the training objects' partial views: weighted BCE plus the adversarial term of eq. (4), Adam, 1..max_views views per batch; keeps the generator of the epoch with the best validation IoU; checkpoints after each epoch so an interrupted training resumes.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
             "partials",
@@ -204,6 +217,15 @@ impl Stage for RganTrain {
         let targets = inputs.get("targets")?;
         let train_set = examples(partials, targets, &selected(inputs, &p.train_on)?)?;
         let validation = examples(partials, targets, &selected(inputs, &p.validate_on)?)?;
+        if p.validate_on.iter().any(|s| s == "test") {
+            ctx.warn("validate_on includes `test`: the epoch kept is chosen on test objects, so their scores are no longer a fair test");
+        }
+        if validation.is_empty() {
+            ctx.warn(&format!(
+                "no objects in {:?} to validate on: the last epoch is kept, chosen by nothing",
+                p.validate_on
+            ));
+        }
         let Some(first) = train_set.first() else {
             return Err(StageError::msg(format!(
                 "the split has no objects in {:?} to train on",
@@ -214,16 +236,18 @@ impl Stage for RganTrain {
         config.validate().map_err(StageError::msg)?;
         let started = Instant::now();
         let trained = train(p, &config, &train_set, &validation, ctx, None)?;
-        let last = trained.log.last().expect("at least one epoch");
+        let kept = &trained.log[trained.kept_epoch as usize - 1];
         let summary = format!(
-            "{} ({} generator parameters) trained {} epochs on {} objects in {:.0} s: reconstruction loss {:.4}, validation IoU {:.1} %",
+            "{} ({} generator parameters) trained {} epochs on {} objects in {:.0} s; kept epoch {} (reconstruction loss {:.4}, IoU {:.1} % on {} validation objects)",
             config.aggregation.name(),
             trained.generator.num_params(),
             p.epochs,
             train_set.len(),
             started.elapsed().as_secs_f64(),
-            last.reconstruction_loss,
-            100.0 * last.validation_iou
+            trained.kept_epoch,
+            kept.reconstruction_loss,
+            100.0 * kept.validation_iou,
+            validation.len()
         );
         Ok(Outputs::new()
             .with(
@@ -287,6 +311,7 @@ pub fn train(
     let (mut generator, mut discriminator) = init_networks(config, ctx.seed(), &device);
     let mut optimizers = Optimizers::new();
     let mut log = Vec::new();
+    let mut best: Option<Generator> = None;
     let adversarial = p.adversarial_weight > 0.0;
     let checkpoint = ctx.checkpoints().map(|dir| dir.join("training.ckpt"));
     if let Some(path) = &checkpoint
@@ -299,7 +324,9 @@ pub fn train(
             Optimizers::new(),
         ) {
             Ok(resumed) => {
-                (generator, discriminator, optimizers, log) = resumed;
+                let kept;
+                (generator, discriminator, optimizers, log, kept) = resumed;
+                best = Some(kept);
                 ctx.note(&format!("resuming after epoch {}", log.len()));
             }
             Err(e) => ctx.warn(&format!("{e}; training starts over")),
@@ -392,8 +419,12 @@ pub fn train(
             100.0 * entry.validation_iou
         ));
         log.push(entry);
+        if kept_epoch(&log) == epoch {
+            best = Some(generator.valid());
+        }
         if let Some(path) = &checkpoint {
-            write_checkpoint(path, &generator, &discriminator, &optimizers, &log)?;
+            let kept = best.as_ref().expect("set after the first epoch");
+            write_checkpoint(path, &generator, &discriminator, &optimizers, &log, kept)?;
         }
         if stop_after == Some(log.len()) && log.len() < p.epochs {
             return Err(StageError::Cancelled);
@@ -401,10 +432,24 @@ pub fn train(
     }
     Ok(Trained {
         config: *config,
-        generator: generator.valid(),
+        generator: best.unwrap_or_else(|| generator.valid()),
+        kept_epoch: kept_epoch(&log),
         discriminator: adversarial.then(|| discriminator.valid()),
         log,
     })
+}
+
+/// The epoch whose generator is kept: the highest validation IoU, the earliest on a tie;
+/// the last when nothing was validated (every IoU NaN).
+fn kept_epoch(log: &[EpochLog]) -> u32 {
+    let mut kept = log.last().map_or(0, |e| e.epoch);
+    let mut best = f64::NEG_INFINITY;
+    for e in log {
+        if e.validation_iou > best {
+            (best, kept) = (e.validation_iou, e.epoch);
+        }
+    }
+    kept
 }
 
 /// `k` of a scan's `n` views in random order: one from each k-th of the scan when `spread`,
@@ -443,20 +488,21 @@ pub fn mean_iou(
     let predicted = predict(
         generator,
         &all,
-        views,
+        (views, ViewProtocol::Spread),
         batch_size,
         free_space,
         &compute_device(),
     )?;
-    let total: f64 = examples
+    let ious: Vec<f64> = examples
         .iter()
         .zip(&predicted)
+        .filter(|(example, _)| scorable(&example.truth))
         .map(|(example, p)| {
             let grid = threshold_grid(p, example.truth.size(), 0.5);
             scores(&grid, &example.truth).iou
         })
-        .sum();
-    Ok(total / examples.len() as f64)
+        .collect();
+    Ok(ious.iter().sum::<f64>() / ious.len() as f64)
 }
 
 fn log_table(log: &[EpochLog]) -> Result<RecordBatch, StageError> {
@@ -475,7 +521,8 @@ fn log_table(log: &[EpochLog]) -> Result<RecordBatch, StageError> {
 
 // A checkpoint: a magic line, then length-prefixed sections (generator, discriminator,
 // their optimizer states, the log as JSON), then the blake3 hash of all that.
-const MAGIC: &[u8] = b"volgrasp rgan.train checkpoint 1\n";
+// 2: a sixth section, the generator of the best validation epoch so far.
+const MAGIC: &[u8] = b"volgrasp rgan.train checkpoint 2\n";
 
 fn write_checkpoint(
     path: &Path,
@@ -483,6 +530,7 @@ fn write_checkpoint(
     discriminator: &Discriminator,
     optimizers: &Optimizers,
     log: &[EpochLog],
+    best: &Generator,
 ) -> Result<(), StageError> {
     let optimizer_bytes = |o: &ModuleOptimizer| {
         o.into_bytes()
@@ -495,6 +543,7 @@ fn write_checkpoint(
         optimizer_bytes(&optimizers.generator)?,
         optimizer_bytes(&optimizers.discriminator)?,
         serde_json::to_vec(log).expect("the log serialises"),
+        to_bytes(best)?,
     ];
     let mut bytes = MAGIC.to_vec();
     for s in &sections {
@@ -513,7 +562,14 @@ fn write_checkpoint(
     fs::rename(&temp, path).map_err(io)
 }
 
-type Resumed = (Generator, Discriminator, Optimizers, Vec<EpochLog>);
+/// The networks, optimizers and log to go on from, and the best generator so far.
+type Resumed = (
+    Generator,
+    Discriminator,
+    Optimizers,
+    Vec<EpochLog>,
+    Generator,
+);
 
 /// The training state saved in `path`, loaded into the given networks and optimizers.
 fn read_checkpoint(
@@ -526,6 +582,7 @@ fn read_checkpoint(
     let bytes = fs::read(path).map_err(|e| StageError::msg(format!("cannot read {what}: {e}")))?;
     let sections = split_checkpoint(&bytes)
         .ok_or_else(|| StageError::msg(format!("{what} is truncated or corrupt")))?;
+    let best = from_bytes(generator.valid(), sections[5], &what)?;
     let generator = from_bytes(generator, sections[0], &what)?;
     let discriminator = from_bytes(discriminator, sections[1], &what)?;
     let optimizer = |o: ModuleOptimizer, b: &[u8]| {
@@ -538,7 +595,7 @@ fn read_checkpoint(
     };
     let log: Vec<EpochLog> = serde_json::from_slice(sections[4])
         .map_err(|e| StageError::msg(format!("{what}: log: {e}")))?;
-    Ok((generator, discriminator, optimizers, log))
+    Ok((generator, discriminator, optimizers, log, best))
 }
 
 fn split_checkpoint(bytes: &[u8]) -> Option<Vec<&[u8]>> {
@@ -555,7 +612,7 @@ fn split_checkpoint(bytes: &[u8]) -> Option<Vec<&[u8]>> {
         sections.push(section);
         rest = tail;
     }
-    (sections.len() == 5).then_some(sections)
+    (sections.len() == 6).then_some(sections)
 }
 
 #[cfg(test)]
@@ -675,9 +732,28 @@ mod tests {
     #[test]
     fn the_same_seed_gives_the_same_weights_and_a_resumed_training_equals_a_whole_one() {
         let objects = boxes(3);
-        let p = tiny(3, 0.05);
+        // With the observation channels too, so their start from the hull is trainable.
+        let p = TrainParams {
+            observations: true,
+            free_space: true,
+            ..tiny(3, 0.05)
+        };
         let config = p.network(32);
         let whole = train(&p, &config, &objects, &objects, &Context::quiet(5), None).unwrap();
+        // The generator kept is the best validation epoch's.
+        let best = whole
+            .log
+            .iter()
+            .max_by(|a, b| {
+                a.validation_iou
+                    .total_cmp(&b.validation_iou)
+                    .then(b.epoch.cmp(&a.epoch))
+            })
+            .unwrap();
+        assert_eq!(whole.kept_epoch, best.epoch, "{:?}", whole.log);
+        let kept_iou =
+            mean_iou(&whole.generator, &objects, p.max_views, p.batch_size, true).unwrap();
+        assert_eq!(kept_iou, best.validation_iou);
         let again = train(&p, &config, &objects, &objects, &Context::quiet(5), None).unwrap();
         assert!(model_bytes(&whole) == model_bytes(&again));
         assert_eq!(whole.log, again.log);

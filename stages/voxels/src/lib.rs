@@ -6,7 +6,11 @@
 //! mesh), so a voxel is always `(extent_m / size)³` — at the defaults 32³ and 0.32 m,
 //! exactly 1 cm³ — and volumes compare across objects. With `box = "fit"` each object
 //! gets the cube around its bounding box grown by `margin`: finer voxels for small
-//! parts, but the box then carries ground-truth size into the partial inputs.
+//! parts, but the box then carries ground-truth size into the partial inputs. With
+//! `box = "observed"` the cube is fitted to the points the object's scans saw instead,
+//! so the box tells no method more than the views do.
+
+use std::collections::BTreeMap;
 
 use arrow_array::types::Float32Type;
 use arrow_array::{BinaryArray, Float64Array, ListArray, RecordBatch, StringArray, UInt32Array};
@@ -16,7 +20,7 @@ use volgrasp_api::{
     Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
     list_values,
 };
-use volgrasp_geometry::{GridSpec, VoxelGrid, voxelize};
+use volgrasp_geometry::{GridSpec, Vec3, VoxelGrid, voxelize};
 
 mod depth;
 pub use depth::{DepthView, free_voxels};
@@ -26,6 +30,7 @@ pub use depth::{DepthView, free_voxels};
 pub enum GridBox {
     Fixed,
     Fit,
+    Observed,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -33,12 +38,17 @@ pub enum GridBox {
 pub struct VoxelsParams {
     /// Voxels per edge, m (default 32).
     pub size: usize,
-    /// `"fixed"` (default): one metric cube for all objects; `"fit"`: each object's own.
+    /// `"fixed"` (default): one metric cube for all objects; `"fit"`: each object's own,
+    /// the cube around its true mesh (every method is then told the object's true centre
+    /// and size); `"observed"`: the cube around the points its scans saw (the `scans`
+    /// input), which is all a method could know. The observed cube can miss what no view
+    /// saw: such objects are reported as clipped.
     #[serde(rename = "box")]
     pub grid_box: GridBox,
     /// Edge of the fixed cube in metres (default 0.32).
     pub extent_m: f64,
-    /// With `box = "fit"`: grow the bounding cube by this fraction (default 0.05).
+    /// With `box = "fit"` or `"observed"`: grow the bounding cube by this fraction
+    /// (default 0.05).
     pub margin: f64,
 }
 
@@ -53,17 +63,25 @@ impl Default for VoxelsParams {
     }
 }
 
+/// A ground truth with fewer occupied voxels than this is a data error, not an object:
+/// IoU against it is undefined (empty against empty) or decided by a voxel or two.
+pub const MIN_TRUTH_VOXELS: usize = 8;
+
 pub struct Voxels;
 
 impl Stage for Voxels {
     type Params = VoxelsParams;
     const KIND: &'static str = "voxels";
-    const VERSION: u32 = 1;
+    // 2: open meshes are filled by the generalized winding number instead of leaking.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Exact solid voxelization of each mesh (interior filled, nonzero winding rule, so overlapping parts count once): a voxel is occupied when its centre is inside. Also each object's solid volume in cm3.";
-    const INPUTS: &'static [Slot] = &[Slot::new(
-        "objects",
-        "the `meshes` table of an `objects` stage",
-    )];
+    const INPUTS: &'static [Slot] = &[
+        Slot::new("objects", "the `meshes` table of an `objects` stage"),
+        Slot::many(
+            "scans",
+            "with box = \"observed\": the `views` table of a `scans` stage of these objects",
+        ),
+    ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "grids",
         "object_id, category, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied, volume_cm3, clipped",
@@ -93,23 +111,31 @@ impl Stage for Voxels {
 
     fn run(&self, p: &VoxelsParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
         let objects = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
+        let observed = match (p.grid_box, inputs.optional("scans")?) {
+            (GridBox::Observed, Some(scans)) => observed_bounds(scans)?,
+            (GridBox::Observed, None) => {
+                return Err(StageError::msg(
+                    "box = \"observed\" needs the scans it is observed from: add `scans = \"<your scans stage>\"` to this stage's `in`",
+                ));
+            }
+            _ => BTreeMap::new(),
+        };
         let progress = ctx.progress("objects", objects.len() as u64);
         let results: Vec<(GridSpec, VoxelGrid, bool)> = objects
             .par_iter()
-            .map(|(_, _, mesh)| {
+            .map(|(id, _, mesh)| {
                 ctx.check_cancelled()?;
                 let (lo, hi) = mesh.bounds().unwrap_or(([0.0; 3], [0.0; 3]));
                 let spec = match p.grid_box {
                     GridBox::Fixed => GridSpec::centred(p.size, p.extent_m),
-                    GridBox::Fit => {
-                        let edge =
-                            (0..3).map(|k| hi[k] - lo[k]).fold(1e-6, f64::max) * (1.0 + p.margin);
-                        let centre = [0, 1, 2].map(|k| (lo[k] + hi[k]) / 2.0);
-                        GridSpec {
-                            size: p.size,
-                            origin: centre.map(|c| c - edge / 2.0),
-                            voxel: edge / p.size as f64,
-                        }
+                    GridBox::Fit => cube_around(lo, hi, p),
+                    GridBox::Observed => {
+                        let (lo, hi) = observed.get(id.as_str()).copied().ok_or_else(|| {
+                            StageError::msg(format!(
+                                "object `{id}` has no scanned points to observe its box from"
+                            ))
+                        })?;
+                        cube_around(lo, hi, p)
                     }
                 };
                 let box_hi = spec.origin.map(|o| o + spec.voxel * p.size as f64);
@@ -130,6 +156,33 @@ impl Stage for Voxels {
                 "{} objects extend beyond the grid box and are cut off (raise extent_m or use box = \"fit\"): {}",
                 clipped.len(),
                 clipped.join(", ")
+            ));
+        }
+        let open: Vec<String> = objects
+            .iter()
+            .filter_map(|(id, _, mesh)| {
+                let edges = mesh.boundary_edges();
+                (edges > 0).then(|| format!("{id} ({edges} open edges)"))
+            })
+            .collect();
+        if !open.is_empty() {
+            ctx.warn(&format!(
+                "{} objects have open surfaces, so their inside is estimated (generalized winding number) where a column passes a hole: {}",
+                open.len(),
+                open.join(", ")
+            ));
+        }
+        let empty: Vec<String> = objects
+            .iter()
+            .zip(&results)
+            .filter(|(_, r)| r.1.count() < MIN_TRUTH_VOXELS)
+            .map(|(o, r)| format!("{} ({} voxels)", o.0, r.1.count()))
+            .collect();
+        if !empty.is_empty() {
+            ctx.warn(&format!(
+                "{} objects have almost no solid at this resolution (fewer than {MIN_TRUTH_VOXELS} voxels), so no score on them means anything and `metrics` leaves them out; raise `size`, use box = \"fit\", or check the mesh's units: {}",
+                empty.len(),
+                empty.join(", ")
             ));
         }
         let volumes: Vec<f64> = results
@@ -169,6 +222,37 @@ impl Stage for Voxels {
         );
         Ok(Outputs::new().with("grids", table).summary(summary))
     }
+}
+
+/// The cube around the box `lo`..`hi`, grown by the margin.
+fn cube_around(lo: Vec3, hi: Vec3, p: &VoxelsParams) -> GridSpec {
+    let edge = (0..3).map(|k| hi[k] - lo[k]).fold(1e-6, f64::max) * (1.0 + p.margin);
+    let centre = [0, 1, 2].map(|k| (lo[k] + hi[k]) / 2.0);
+    GridSpec {
+        size: p.size,
+        origin: centre.map(|c| c - edge / 2.0),
+        voxel: edge / p.size as f64,
+    }
+}
+
+/// The bounding box of all the points each object's views saw (object frame).
+fn observed_bounds(scans: &RecordBatch) -> Result<BTreeMap<&str, (Vec3, Vec3)>, StageError> {
+    let ids = column::<StringArray>(scans, "object_id")?;
+    let points = column::<ListArray>(scans, "points")?;
+    let mut bounds: BTreeMap<&str, (Vec3, Vec3)> = BTreeMap::new();
+    for row in 0..scans.num_rows() {
+        for p in list_values::<Float32Type>(points, row)?.chunks_exact(3) {
+            let p = [p[0] as f64, p[1] as f64, p[2] as f64];
+            let (lo, hi) = bounds
+                .entry(ids.value(row))
+                .or_insert(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]));
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+    }
+    Ok(bounds)
 }
 
 /// The columns that say where each row's grid sits: `size`, `origin_x/y/z`, `voxel_m`.
@@ -443,5 +527,44 @@ impl Stage for GridChamfer {
             "{} objects, mean RMS surface distance {mean:.1} mm",
             rows.len()
         )))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_observed_box_is_the_cube_around_every_view_s_points() {
+        let points = vec![
+            vec![0.0f32, 0.0, 0.0, 0.1, 0.02, 0.0],
+            vec![0.05, -0.04, 0.03],
+            vec![9.0, 9.0, 9.0],
+        ];
+        let scans = TableBuilder::new()
+            .column("object_id", StringArray::from(vec!["a", "a", "b"]))
+            .column("points", volgrasp_api::list_column::<Float32Type>(&points))
+            .build()
+            .unwrap();
+        let bounds = observed_bounds(&scans).unwrap();
+        let (lo, hi) = bounds["a"];
+        let close = |a: Vec3, b: Vec3| (0..3).all(|k| (a[k] - b[k]).abs() < 1e-6);
+        assert!(
+            close(lo, [0.0, -0.04, 0.0]) && close(hi, [0.1, 0.02, 0.03]),
+            "{lo:?} {hi:?}"
+        );
+        let p = VoxelsParams {
+            size: 10,
+            margin: 0.0,
+            ..VoxelsParams::default()
+        };
+        // The cube's edge is the box's longest side, centred on the box.
+        let spec = cube_around(lo, hi, &p);
+        assert!((spec.voxel - 0.01).abs() < 1e-9);
+        assert!(
+            close(spec.origin, [0.0, -0.06, -0.035]),
+            "{:?}",
+            spec.origin
+        );
     }
 }
