@@ -48,6 +48,8 @@ enum Command {
     /// Run a pipeline (or one variant), skipping stages whose outputs are cached.
     Run {
         pipeline: PathBuf,
+        /// Run only these stages and the stages they need (default: all).
+        stages: Vec<String>,
         #[arg(long)]
         variant: Option<String>,
         /// Stages run at once (default: the number of cores).
@@ -197,11 +199,15 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
     match cli.command {
         Command::Run {
             pipeline,
+            stages,
             variant,
             jobs,
             json,
         } => {
-            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (_, mut plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            if !stages.is_empty() {
+                plan = plan.only(&stages)?;
+            }
             let cache = open_cache(&cli.cache)?;
             run_one(&plan, &cache, jobs_or_default(jobs), json)
         }

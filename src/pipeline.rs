@@ -149,6 +149,9 @@ pub struct Plan {
     pub seed: u64,
     pub base_dir: PathBuf,
     pub stages: Vec<PlannedStage>,
+    /// Whether stages were left out ([`Plan::only`]): the run record then keeps what the
+    /// last run recorded of them.
+    pub partial: bool,
 }
 
 impl Plan {
@@ -158,6 +161,48 @@ impl Plan {
 
     pub fn index_of(&self, stage: &str) -> Option<usize> {
         self.stages.iter().position(|s| s.name == stage)
+    }
+
+    /// The plan cut down to `targets` and the stages they need, in the same order; an
+    /// unknown name is an error with the nearest stage.
+    pub fn only(mut self, targets: &[String]) -> Result<Plan, String> {
+        let mut needed = vec![false; self.stages.len()];
+        for target in targets {
+            let Some(i) = self.index_of(target) else {
+                let names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
+                let hint = match crate::diagnostic::nearest(target, &names) {
+                    Some(best) => format!("did you mean `{best}`?"),
+                    None => format!("its stages are: {}", names.join(", ")),
+                };
+                return Err(format!(
+                    "error: no stage `{target}` in pipeline `{}`; {hint}",
+                    self.pipeline
+                ));
+            };
+            needed[i] = true;
+        }
+        // Stages come in dependency order, so walking back marks every ancestor.
+        for i in (0..self.stages.len()).rev() {
+            if needed[i] {
+                for (_, from, _) in &self.stages[i].inputs {
+                    needed[*from] = true;
+                }
+            }
+        }
+        let mut new_index = vec![usize::MAX; self.stages.len()];
+        let mut kept = Vec::new();
+        for (i, mut stage) in std::mem::take(&mut self.stages).into_iter().enumerate() {
+            if needed[i] {
+                for (_, from, _) in &mut stage.inputs {
+                    *from = new_index[*from];
+                }
+                new_index[i] = kept.len();
+                kept.push(stage);
+            }
+        }
+        self.partial |= self.stages.len() != kept.len();
+        self.stages = kept;
+        Ok(self)
     }
 }
 
@@ -815,6 +860,7 @@ impl PipelineFile {
                 base_dir
             },
             stages: ordered,
+            partial: false,
         })
     }
 }

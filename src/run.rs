@@ -591,7 +591,7 @@ pub fn run(
             .and_then(|r| r.stages.iter().find(|(n, _)| n == name))
             .map(|(_, k)| k.clone())
     };
-    let stages = report
+    let mut stages: Vec<(String, String)> = report
         .stages
         .iter()
         .filter_map(|s| {
@@ -599,6 +599,14 @@ pub fn run(
             Some((s.name.clone(), key))
         })
         .collect();
+    // A run of some stages (`run P STAGE…`) keeps what the last run recorded of the others.
+    if let Some(previous) = previous.as_ref().filter(|_| plan.partial) {
+        for (name, key) in &previous.stages {
+            if plan.index_of(name).is_none() {
+                stages.push((name.clone(), key.clone()));
+            }
+        }
+    }
     let recorded = cache.write_run(&RunRecord {
         pipeline: plan.pipeline.clone(),
         variant: plan.variant_label().to_string(),

@@ -365,3 +365,34 @@ fn gc_keeps_what_recorded_runs_use() {
         "variants' records are roots too"
     );
 }
+
+#[test]
+fn a_run_of_named_stages_runs_them_and_what_they_need_and_keeps_the_rest() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    let first = p.run(&["run", "p.toml", "voxels", "--json"]);
+    assert_eq!(first.code, 0, "{}", first.stderr);
+    let ran: Vec<String> = first.states().into_iter().map(|(s, _)| s).collect();
+    assert_eq!(ran, vec!["objects", "voxels"]);
+
+    let all = p.run(&["run", "p.toml", "--json"]);
+    assert_eq!(all.state("voxels"), "cached");
+    assert_eq!(all.state("scans"), "executed");
+    // Running one stage again records it without forgetting the others: gc keeps them.
+    assert_eq!(p.run(&["run", "p.toml", "split"]).code, 0);
+    assert_eq!(p.run(&["gc"]).code, 0);
+    let again = p.run(&["run", "p.toml", "--json"]);
+    assert!(
+        again.states().iter().all(|(_, s)| s == "cached"),
+        "{:?}",
+        again.states()
+    );
+
+    let typo = p.run(&["run", "p.toml", "voxel"]);
+    assert_ne!(typo.code, 0);
+    assert!(
+        typo.stderr.contains("did you mean `voxels`?"),
+        "{}",
+        typo.stderr
+    );
+}

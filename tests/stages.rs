@@ -568,3 +568,66 @@ fn retrieved_grasps_are_tried_and_scored_with_intervals_reproducibly() {
         bad.stderr
     );
 }
+
+/// An interrupted `grasp.train` resumes at the first task it had not finished, and the
+/// result is the one an uninterrupted run computes.
+#[test]
+fn grasp_training_resumes_from_the_tasks_it_finished() {
+    let p = Project::new();
+    let pipeline = format!("{PIPELINE}{GRASPING}").replace(
+        "tasks = [\"lift\"]\nepisodes = 16",
+        "tasks = [\"lift\", \"wrap_grasp\"]\nepisodes = 16",
+    );
+    p.write("p.toml", &pipeline);
+    let whole = p.run(&["--cache", "a", "run", "p.toml", "refine", "--json"]);
+    assert_eq!(whole.code, 0, "{}", whole.stderr);
+    let key = whole.json()["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "refine")
+        .unwrap()["key"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let show = |cache: &str, output: &str| -> Vec<serde_json::Value> {
+        let r = p.run(&[
+            "--cache", cache, "show", "p.toml", "refine", "--output", output, "--format", "json",
+        ]);
+        serde_json::from_str(&r.stdout).unwrap()
+    };
+    let (policies, log) = (show("a", "policies"), show("a", "log"));
+
+    // What an interruption after the first task leaves: that task's policy and log.
+    let lift = serde_json::json!([{
+        "task": "lift",
+        "parameters": policies[0]["parameters"],
+        "log": log.iter().filter(|l| l["task"] == "lift")
+            .map(|l| serde_json::json!([l["update"], l["episodes"], l["success"]]))
+            .collect::<Vec<_>>(),
+    }]);
+    assert_eq!(policies[0]["task"], "lift");
+    let mut bytes = serde_json::to_vec(&lift).unwrap();
+    let hash = *blake3::hash(&bytes).as_bytes();
+    bytes.extend_from_slice(&hash);
+    assert_eq!(p.run(&["--cache", "b", "run", "p.toml", "kb"]).code, 0);
+    let dir = p.path("b/checkpoints").join(&key);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("policies.json"), &bytes).unwrap();
+
+    let resumed = p.run(&["--cache", "b", "run", "p.toml", "refine"]);
+    assert_eq!(resumed.code, 0, "{}", resumed.stderr);
+    assert!(
+        resumed
+            .stderr
+            .contains("lift: trained before the interruption"),
+        "{}",
+        resumed.stderr
+    );
+    assert_eq!(show("b", "policies"), policies);
+    assert_eq!(show("b", "log"), log);
+    assert!(
+        !dir.exists(),
+        "the checkpoint is removed once the outputs are stored"
+    );
+}

@@ -247,7 +247,24 @@ impl Stage for GraspTrain {
         let mut rows = PolicyRows::default();
         let mut log = LogRows::default();
         let progress = ctx.progress("episodes", (p.episodes * p.tasks.len()) as u64);
+        let checkpoint = ctx.checkpoints().map(|dir| dir.join("policies.json"));
+        let mut finished = checkpoint
+            .as_deref()
+            .map(|path| read_finished(path, ctx))
+            .unwrap_or_default();
         for &task in &p.tasks {
+            if let Some(done) = finished.iter().find(|f| f.task == task.name()) {
+                ctx.note(&format!(
+                    "{}: trained before the interruption, resumed from its checkpoint",
+                    task.name()
+                ));
+                for &(update, episodes, success) in &done.log {
+                    log.push(task, update, episodes, success);
+                }
+                rows.push(task, p, done.parameters.clone());
+                progress.advance(p.episodes as u64);
+                continue;
+            }
             let mut cases = Vec::new();
             for (id, _, mesh) in meshes.iter().filter(|(id, ..)| training.contains(id)) {
                 let Some(grasp) = best.get(&(id.clone(), task)) else {
@@ -308,7 +325,25 @@ impl Stage for GraspTrain {
                 100.0 * first,
                 100.0 * log.success.last().copied().unwrap_or(0.0)
             ));
-            rows.push(task, p, ppo.net.parameters());
+            let parameters = ppo.net.parameters();
+            rows.push(task, p, parameters.clone());
+            finished.push(FinishedTask {
+                task: task.name().to_string(),
+                parameters,
+                log: (log.task.iter().enumerate())
+                    .filter(|(_, t)| **t == task.name())
+                    .map(|(i, _)| {
+                        (
+                            log.update[i] as usize,
+                            log.episodes[i] as usize,
+                            log.success[i],
+                        )
+                    })
+                    .collect(),
+            });
+            if let Some(path) = &checkpoint {
+                write_finished(path, &finished)?;
+            }
         }
         let summary = format!(
             "{} policies trained on {} objects",
@@ -320,6 +355,49 @@ impl Stage for GraspTrain {
             .with("log", log.table()?)
             .summary(summary))
     }
+}
+
+/// One task's policy, kept in the stage's checkpoint folder once trained, so that an
+/// interrupted `grasp.train` resumes at the next task (not within one: PPO's rollout
+/// state is not saved).
+#[derive(Serialize, Deserialize)]
+struct FinishedTask {
+    task: String,
+    parameters: Vec<f32>,
+    /// (update, episodes, success) as in the `log` output.
+    log: Vec<(usize, usize, f64)>,
+}
+
+fn read_finished(path: &std::path::Path, ctx: &Context) -> Vec<FinishedTask> {
+    let Ok(bytes) = std::fs::read(path) else {
+        return Vec::new();
+    };
+    // The last 32 bytes are the blake3 hash of the rest: a torn or damaged file is
+    // noticed, set aside and the training starts over.
+    let read = bytes
+        .split_at_checked(bytes.len().saturating_sub(32))
+        .filter(|(content, hash)| blake3::hash(content).as_bytes() == *hash)
+        .and_then(|(content, _)| serde_json::from_slice(content).ok());
+    read.unwrap_or_else(|| {
+        ctx.warn(&format!(
+            "checkpoint {} is damaged; training starts over",
+            path.display()
+        ));
+        Vec::new()
+    })
+}
+
+fn write_finished(path: &std::path::Path, finished: &[FinishedTask]) -> Result<(), StageError> {
+    let mut bytes = serde_json::to_vec(finished).expect("policies serialize");
+    let hash = blake3::hash(&bytes);
+    bytes.extend_from_slice(hash.as_bytes());
+    let io = |e: std::io::Error| {
+        StageError::msg(format!("cannot write checkpoint {}: {e}", path.display()))
+    };
+    std::fs::create_dir_all(path.parent().expect("a checkpoint folder")).map_err(io)?;
+    let temp = path.with_extension("tmp");
+    std::fs::write(&temp, &bytes).map_err(io)?;
+    std::fs::rename(&temp, path).map_err(io)
 }
 
 #[derive(Default)]

@@ -325,7 +325,7 @@ impl Decoder {
             // the corrections (the hidden concavities carving cannot see).
             let weight = output.weight.val();
             let shape = weight.dims();
-            let mut values = weight.into_data().to_vec::<f32>().expect("f32 weights");
+            let mut values = weight.into_data().try_to_vec::<f32>().expect("f32 weights");
             let hull_centre = ((last + 1) * 27) + 13; // [0, last + 1, 1, 1, 1]
             values[hull_centre] = 4.0;
             output.weight = Param::from_tensor(Tensor::from_data(
@@ -510,7 +510,7 @@ mod tests {
             ),
             &device,
         );
-        let pooled = observations(views).into_data().to_vec::<f32>().unwrap();
+        let pooled = observations(views).into_data().try_to_vec::<f32>().unwrap();
         // The union of the surfaces, then the hull: voxels 1 and 2 are seen empty once.
         assert_eq!(pooled, vec![1.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0]);
     }
