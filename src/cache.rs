@@ -105,7 +105,52 @@ pub struct Manifest {
     pub backend: Option<String>,
     pub outputs: BTreeMap<String, ArtifactRef>,
     pub summary: Vec<String>,
+    /// What the stage warned of when it ran, said again (briefly) when it is cached.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
     pub seconds: f64,
+    /// Where and when the stage ran; not part of the key.
+    #[serde(default)]
+    pub provenance: Provenance,
+}
+
+/// Where a stage's outputs came from: informational, never part of a key.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    /// Seconds since 1970 when the stage finished.
+    pub finished_unix: u64,
+    pub host: String,
+    pub volgrasp_version: String,
+    /// `git rev-parse HEAD` in the pipeline's folder, when it is in a repository.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub git_revision: Option<String>,
+}
+
+impl Provenance {
+    /// The provenance of a stage finishing now, run from a pipeline in `folder`.
+    pub fn now(folder: &Path) -> Provenance {
+        let finished_unix = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
+        let host = fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|h| h.trim().to_string())
+            .or_else(|_| std::env::var("HOSTNAME"))
+            .unwrap_or_default();
+        let git_revision = std::process::Command::new("git")
+            .args(["rev-parse", "HEAD"])
+            .current_dir(folder)
+            .stderr(std::process::Stdio::null())
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+        Provenance {
+            finished_unix,
+            host,
+            volgrasp_version: env!("CARGO_PKG_VERSION").to_string(),
+            git_revision,
+        }
+    }
 }
 
 /// The stage keys of the latest run of one pipeline variant.

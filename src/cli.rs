@@ -59,6 +59,25 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Variants side by side: the params that differ and each stage's headline numbers,
+    /// from the cache (nothing runs).
+    Compare {
+        pipeline: PathBuf,
+        /// The variants to compare, in this order (`base` is the base pipeline; default:
+        /// the base and every variant).
+        #[arg(long)]
+        variant: Vec<String>,
+        #[arg(long, value_enum, default_value = "text")]
+        format: crate::compare::Format,
+    },
+    /// What differs between two variants: params and headline numbers.
+    Diff {
+        pipeline: PathBuf,
+        a: String,
+        b: String,
+        #[arg(long, value_enum, default_value = "text")]
+        format: crate::compare::Format,
+    },
     /// Run the base pipeline and every variant, computing shared stages once.
     Sweep {
         pipeline: PathBuf,
@@ -211,6 +230,45 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let cache = open_cache(&cli.cache)?;
             run_one(&plan, &cache, jobs_or_default(jobs), json)
         }
+        Command::Compare {
+            pipeline,
+            variant,
+            format,
+        } => {
+            let (file, cache) = (
+                load_checked(&pipeline, registry)?,
+                open_existing_cache(&cli.cache)?,
+            );
+            let names: Vec<String> = if variant.is_empty() {
+                std::iter::once("base".to_string())
+                    .chain(file.variant_names().into_iter().map(str::to_string))
+                    .collect()
+            } else {
+                variant
+            };
+            let plans = plans_of(&file, registry, &names)?;
+            out!("{}", crate::compare::compare(&plans, &cache).render(format));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Diff {
+            pipeline,
+            a,
+            b,
+            format,
+        } => {
+            let (file, cache) = (
+                load_checked(&pipeline, registry)?,
+                open_existing_cache(&cli.cache)?,
+            );
+            let plans = plans_of(&file, registry, &[a, b])?;
+            let differences = crate::compare::compare(&plans, &cache).differences();
+            if differences.rows.is_empty() && format == crate::compare::Format::Text {
+                outln!("no params or headline numbers differ");
+            } else {
+                out!("{}", differences.render(format));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Sweep {
             pipeline,
             jobs,
@@ -314,7 +372,12 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
             let cache = open_cache(&cli.cache)?;
-            let (table, path, name) = output_table(&plan, &cache, &stage, output.as_deref())?;
+            let StageOutput {
+                table,
+                path,
+                name,
+                manifest,
+            } = output_table(&plan, &cache, &stage, output.as_deref())?;
             match format {
                 RowFormat::Table => {
                     outln!(
@@ -322,6 +385,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                         table.num_rows(),
                         path.display()
                     );
+                    outln!("{}", made_by(&manifest));
                     outln!("schema:");
                     for f in table.schema().fields() {
                         outln!("  {}: {}", f.name(), f.data_type());
@@ -356,18 +420,19 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 let (Some(task), Some(method)) = (task, method) else {
                     return Err("error: a grasp is exported with --task and --method (see `volgrasp show P STAGE --output grasps`)".into());
                 };
-                let (grasps, _, _) = output_table(&plan, &cache, &stage, Some("grasps"))?;
+                let grasps = output_table(&plan, &cache, &stage, Some("grasps"))?.table;
                 let i = plan.index_of(&stage).expect("checked above");
                 let (_, from, slot_output) = plan.stages[i]
                     .inputs
                     .iter()
                     .find(|(slot, ..)| slot == "objects")
                     .expect("grasp.eval has an objects input");
-                let (objects, _, _) =
-                    output_table(&plan, &cache, &plan.stages[*from].name, Some(slot_output))?;
+                let objects =
+                    output_table(&plan, &cache, &plan.stages[*from].name, Some(slot_output))?
+                        .table;
                 crate::export::export_grasp(&grasps, &objects, (&object, &task, &method), &out)
             } else {
-                let (table, _, _) = output_table(&plan, &cache, &stage, output.as_deref())?;
+                let table = output_table(&plan, &cache, &stage, output.as_deref())?.table;
                 crate::export::export(&table, &object, view, &out)
             }
             .map_err(|e| format!("error: {e}"))?;
@@ -443,6 +508,25 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// A pipeline file, checked as a whole (every variant).
+fn load_checked(path: &Path, registry: &Registry) -> Result<PipelineFile, String> {
+    let file = PipelineFile::load(path).map_err(|e| e.to_string())?;
+    file.check(registry).map_err(|e| e.to_string())?;
+    Ok(file)
+}
+
+/// The plans of the named variants (`base` is the base pipeline).
+fn plans_of(
+    file: &PipelineFile,
+    registry: &Registry,
+    names: &[String],
+) -> Result<Vec<Plan>, String> {
+    names
+        .iter()
+        .map(|v| file.plan(registry, Some(v)).map_err(|e| e.to_string()))
+        .collect()
 }
 
 fn run_one(plan: &Plan, cache: &Cache, jobs: usize, json: bool) -> Result<ExitCode, String> {
@@ -602,12 +686,45 @@ fn dag(plan: &Plan, format: DagFormat) -> String {
     out
 }
 
+/// One output of a cached stage, and the manifest that produced it.
+struct StageOutput {
+    table: RecordBatch,
+    path: PathBuf,
+    name: String,
+    manifest: crate::cache::Manifest,
+}
+
+/// How and where a stage's outputs were computed, in one line.
+fn made_by(manifest: &crate::cache::Manifest) -> String {
+    let p = &manifest.provenance;
+    let known = |s: &str, unknown: &str| -> String {
+        if s.is_empty() {
+            unknown.to_string()
+        } else {
+            s.to_string()
+        }
+    };
+    let mut line = format!(
+        "computed in {:.2} s by volgrasp {} on {}",
+        manifest.seconds,
+        known(&p.volgrasp_version, "(unknown version)"),
+        known(&p.host, "an unknown host")
+    );
+    if let Some(revision) = &p.git_revision {
+        line += &format!(", revision {}", &revision[..revision.len().min(12)]);
+    }
+    if let Some(backend) = &manifest.backend {
+        line += &format!(", backend {backend}");
+    }
+    line
+}
+
 fn output_table(
     plan: &Plan,
     cache: &Cache,
     stage: &str,
     output: Option<&str>,
-) -> Result<(RecordBatch, PathBuf, String), String> {
+) -> Result<StageOutput, String> {
     let Some(index) = plan.index_of(stage) else {
         let names: Vec<&str> = plan.stages.iter().map(|s| s.name.as_str()).collect();
         let hint = crate::diagnostic::nearest(stage, &names)
@@ -636,7 +753,12 @@ fn output_table(
     let table = cache
         .read_artifact(&artifact.hash)
         .map_err(|e| format!("error: {e}"))?;
-    Ok((table, cache.artifact_path(&artifact.hash), name))
+    Ok(StageOutput {
+        table,
+        path: cache.artifact_path(&artifact.hash),
+        name,
+        manifest,
+    })
 }
 
 /// One cell for people: binary columns as their size, long lists as their length and head.

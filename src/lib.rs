@@ -4,6 +4,7 @@
 
 pub mod cache;
 pub mod cli;
+pub mod compare;
 pub mod diagnostic;
 pub mod export;
 mod file_index;

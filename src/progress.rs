@@ -44,6 +44,7 @@ impl Reporter {
             name: name.to_string(),
             bar: Mutex::new(None),
             plain: Mutex::new(None),
+            warnings: Mutex::new(Vec::new()),
         }
     }
 }
@@ -61,6 +62,18 @@ pub struct StageProgress<'r> {
     name: String,
     bar: Mutex<Option<ProgressBar>>,
     plain: Mutex<Option<Plain>>,
+    warnings: Mutex<Vec<String>>,
+}
+
+impl StageProgress<'_> {
+    /// The warnings the stage gave, in order: kept with its manifest, so that a cached
+    /// run can say them again.
+    pub fn warnings(&self) -> Vec<String> {
+        self.warnings
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
 }
 
 fn eta(done: u64, total: u64, elapsed: Duration) -> String {
@@ -132,6 +145,10 @@ impl ProgressSink for StageProgress<'_> {
     }
 
     fn warn(&self, message: &str) {
+        self.warnings
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(message.to_string());
         self.reporter
             .line(&format!("warning: [{}] {message}", self.name));
     }

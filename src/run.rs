@@ -321,6 +321,22 @@ fn execute(
             summary: manifest.summary.clone(),
         };
     let cached = |m: Manifest| {
+        if !m.warnings.is_empty() {
+            let first = m.warnings[0].chars().take(160).collect::<String>();
+            let more = match m.warnings.len() {
+                1 => String::new(),
+                n => format!(" (and {} more)", n - 1),
+            };
+            reporter.line(&format!(
+                "warning: [{}] (cached) {first}{}{more}",
+                stage.name,
+                if first.len() < m.warnings[0].len() {
+                    "…"
+                } else {
+                    ""
+                }
+            ));
+        }
         let r = report("cached", &m, Vec::new(), m.seconds);
         Outcome::Done(Box::new(m), r)
     };
@@ -387,6 +403,7 @@ fn execute(
         Ok(o) => o,
         Err(error) => return Outcome::Interrupted { key, error },
     };
+    let warnings = sink.warnings();
     drop(sink);
     let seconds = started.elapsed().as_secs_f64();
     let declared: Vec<&str> = stage.stage.outputs().iter().map(|s| s.name).collect();
@@ -420,7 +437,9 @@ fn execute(
         backend: parts.backend.clone(),
         outputs: artifacts,
         summary: outputs.summary.clone(),
+        warnings,
         seconds,
+        provenance: crate::cache::Provenance::now(&plan.base_dir),
     };
     if let Err(e) = cache.write_manifest(&manifest) {
         return Outcome::Failed(e.to_string());

@@ -18,6 +18,7 @@ fn show_prints_schema_rows_and_machine_formats() {
     let table = p.run(&["show", "p.toml", "voxels"]);
     assert!(
         table.stdout.contains("voxels.grids: 6 rows")
+            && table.stdout.contains(" by volgrasp 0.")
             && table.stdout.contains("grid: Binary")
             && table.stdout.contains("<512 bytes>"),
         "{}",
@@ -214,4 +215,56 @@ fn custom_stage_example_runs_from_a_pipeline_file() {
         "{}",
         stock.stderr
     );
+}
+
+#[test]
+fn compare_puts_variants_side_by_side_and_diff_names_what_differs() {
+    let p = Project::new();
+    let scored = format!(
+        "{SMALL}\n[stage.partial_input]\nkind = \"partial_input\"\nin = {{ partials = \"partials\", split = \"split\" }}\nviews = [1, 2]\nsubset = [\"train\", \"test\", \"unseen\"]\n\n[stage.metrics]\nkind = \"metrics\"\nin = {{ reconstructions = [\"partial_input\"], truth = \"voxels\" }}\n"
+    );
+    p.write("p.toml", &scored);
+    assert_eq!(
+        p.run(&["run", "p.toml", "--variant", "three_views"]).code,
+        0
+    );
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+
+    let csv = p.run(&["compare", "p.toml", "--format", "csv"]);
+    assert_eq!(csv.code, 0, "{}", csv.stderr);
+    let lines: Vec<&str> = csv.stdout.lines().collect();
+    assert_eq!(lines[0], "kind,name,base,fine,three_views");
+    assert!(lines.contains(&"param,scans.views,2,2,3"), "{}", csv.stdout);
+    assert!(
+        lines.contains(&"param,voxels.size,16,24,16"),
+        "{}",
+        csv.stdout
+    );
+    // Headline numbers of what ran; `fine` never did, so its cells are empty.
+    let metric = lines
+        .iter()
+        .find(|l| l.starts_with("metric,metrics: partial_input train 1 iou,"))
+        .unwrap_or_else(|| panic!("{}", csv.stdout));
+    let cells: Vec<&str> = metric.split(',').collect();
+    assert!(
+        cells[2].parse::<f64>().is_ok() && cells[4].parse::<f64>().is_ok(),
+        "{metric}"
+    );
+    assert_eq!(cells[3], "", "{metric}");
+
+    let diff = p.run(&["diff", "p.toml", "base", "three_views"]);
+    assert_eq!(diff.code, 0, "{}", diff.stderr);
+    assert!(diff.stdout.contains("scans.views"), "{}", diff.stdout);
+    assert!(!diff.stdout.contains("voxels.size"), "{}", diff.stdout);
+    let md = p.run(&[
+        "compare",
+        "p.toml",
+        "--variant",
+        "base",
+        "--variant",
+        "fine",
+        "--format",
+        "md",
+    ]);
+    assert!(md.stdout.starts_with("|  | base | fine |"), "{}", md.stdout);
 }

@@ -473,6 +473,14 @@ fn voxels_fills_an_open_mesh_without_leaking_and_names_what_cannot_be_scored() {
         .unwrap();
     // 8³ voxels of 1.25 cm: exactly the box, not columns run out to the top of the grid.
     assert_eq!(open_box["occupied"], 512, "{open_box}");
+    // A cached run says the stage's warnings again, briefly.
+    let again = p.run(&["run", "p.toml"]);
+    assert!(
+        again.stderr.contains("warning: [voxels] (cached)")
+            && again.stderr.contains("(and 1 more)"),
+        "{}",
+        again.stderr
+    );
 }
 
 #[test]

@@ -81,6 +81,17 @@ impl ParamError {
     }
 }
 
+/// A stage's headline numbers, for `volgrasp compare`: in output `output`, the rows where
+/// every `only` column has its value, one number (column `value`) per combination of the
+/// `by` columns. `metrics` declares its mean IoU per method, split and view count.
+#[derive(Debug, Clone, Copy)]
+pub struct Headline {
+    pub output: &'static str,
+    pub only: &'static [(&'static str, &'static str)],
+    pub by: &'static [&'static str],
+    pub value: &'static str,
+}
+
 /// A stage kind. Implement this, add one line to a registry, and pipelines can use it.
 ///
 /// `Params` must use `#[serde(default, deny_unknown_fields)]` so that unknown keys are
@@ -98,6 +109,8 @@ pub trait Stage: Send + Sync + 'static {
     const INPUTS: &'static [Slot];
     /// The first output is the stage's main output: the one `in = { x = "stage" }` names.
     const OUTPUTS: &'static [Slot];
+    /// The numbers `volgrasp compare` puts side by side across variants (default: none).
+    const HEADLINES: &'static [Headline] = &[];
 
     /// Checks beyond what the types say (ranges, combinations). Runs before any stage runs.
     fn validate(&self, _params: &Self::Params) -> Result<(), ParamError> {
@@ -138,6 +151,7 @@ pub trait DynStage: Send + Sync {
     fn doc(&self) -> &'static str;
     fn inputs(&self) -> &'static [Slot];
     fn outputs(&self) -> &'static [Slot];
+    fn headlines(&self) -> &'static [Headline];
     /// The params with every default filled in.
     fn default_params(&self) -> serde_json::Value;
     /// Type-checks `raw` (the stage's table less `kind` and `in`) and fills in defaults.
@@ -171,6 +185,9 @@ impl<S: Stage> DynStage for S {
     }
     fn outputs(&self) -> &'static [Slot] {
         S::OUTPUTS
+    }
+    fn headlines(&self) -> &'static [Headline] {
+        S::HEADLINES
     }
     fn default_params(&self) -> serde_json::Value {
         serde_json::to_value(S::Params::default()).expect("params serialize to JSON")

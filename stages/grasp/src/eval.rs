@@ -17,8 +17,8 @@ use rand::RngExt;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{
-    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column, limits,
-    list_column, list_values,
+    Context, Headline, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
+    limits, list_column, list_values,
 };
 
 use crate::refine::Policies;
@@ -190,6 +190,12 @@ impl Stage for GraspEval {
             "at most one `grasp.train` output, whose policies refine the grasps of method `refine`",
         ),
     ];
+    const HEADLINES: &'static [Headline] = &[Headline {
+        output: "success",
+        only: &[],
+        by: &["task", "method"],
+        value: "rate",
+    }];
     const OUTPUTS: &'static [Slot] = &[
         Slot::new(
             "success",

@@ -9,7 +9,7 @@ use arrow_array::types::Float32Type;
 use arrow_array::{Float64Array, ListArray, StringArray, UInt32Array};
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{
-    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
+    Context, Headline, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
     list_values,
 };
 use volgrasp_geometry::VoxelGrid;
@@ -110,6 +110,12 @@ impl Stage for Metrics {
         ),
         Slot::new("truth", "the `grids` table of a `voxels` stage"),
     ];
+    const HEADLINES: &'static [Headline] = &[Headline {
+        output: "by_category",
+        only: &[("category", "all")],
+        by: &["method", "split", "views"],
+        value: "iou",
+    }];
     const OUTPUTS: &'static [Slot] = &[
         Slot::new(
             "per_object",
