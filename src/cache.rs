@@ -171,6 +171,9 @@ pub struct RunRecord {
 pub struct GcReport {
     pub artifacts: Vec<PathBuf>,
     pub manifests: Vec<PathBuf>,
+    /// For each removed manifest that could be read: the stage that computed it, its
+    /// kind, and the bytes of its outputs that go with it.
+    pub results: Vec<(String, String, u64)>,
     /// Checkpoint folders of stages no recorded run is still computing or may resume.
     pub checkpoints: Vec<PathBuf>,
     pub other: Vec<PathBuf>,
@@ -212,6 +215,19 @@ impl Cache {
         let readme = root.join("README.md");
         if !readme.exists() {
             let _ = fs::write(&readme, README);
+        }
+        Ok(Cache {
+            root: Arc::new(root.to_path_buf()),
+            files: Arc::new(FileIndex::new(root.join(FILE_INDEX))),
+        })
+    }
+
+    /// The cache at `root` for commands that only read it (`status`, `show`, `export`):
+    /// creates nothing, so a cache that does not exist yet reads as empty.
+    pub fn open_read_only(root: &Path) -> Result<Cache, CacheError> {
+        let is_new = fs::read_dir(root).map_or(true, |mut d| d.next().is_none());
+        if !is_new && !is_cache(root) {
+            return Err(not_a_cache(root));
         }
         Ok(Cache {
             root: Arc::new(root.to_path_buf()),
@@ -522,6 +538,13 @@ impl Cache {
         for path in self.files_under("stages") {
             let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
             if !keys.contains(key) {
+                if let Some(m) = is_hash(key).then(|| self.manifest(key)).flatten() {
+                    let bytes = (m.outputs.values())
+                        .filter(|a| !live_artifacts.contains(&a.hash))
+                        .map(|a| a.bytes)
+                        .sum();
+                    report.results.push((m.stage, m.kind, bytes));
+                }
                 report.manifests.push(path);
             }
         }

@@ -189,6 +189,11 @@ fn open_cache(dir: &Path) -> Result<Cache, String> {
     Cache::open(dir).map_err(|e| format!("error: cannot open the cache: {e}"))
 }
 
+/// For commands that only read: creates no folder.
+fn open_read_only_cache(dir: &Path) -> Result<Cache, String> {
+    Cache::open_read_only(dir).map_err(|e| format!("error: cannot open the cache: {e}"))
+}
+
 fn open_existing_cache(dir: &Path) -> Result<Cache, String> {
     Cache::open_existing(dir).map_err(|e| format!("error: {e}"))
 }
@@ -329,7 +334,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             json,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
-            let cache = open_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache)?;
             let report = run::status(&plan, &cache);
             if json {
                 outln!(
@@ -338,6 +343,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 );
             } else {
                 print_report(&report, None);
+                outln!("(cache {})", cli.cache.display());
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -371,7 +377,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             rows,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
-            let cache = open_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache)?;
             let StageOutput {
                 table,
                 path,
@@ -412,7 +418,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             out,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
-            let cache = open_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache)?;
             let is_grasp_eval = plan
                 .index_of(&stage)
                 .is_some_and(|i| plan.stages[i].kind == "grasp.eval");
@@ -443,8 +449,17 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let cache = open_existing_cache(&cli.cache)?;
             let r = cache.gc(dry_run).map_err(|e| format!("error: {e}"))?;
             let verb = if dry_run { "would remove" } else { "removed" };
-            for p in r.manifests.iter().chain(&r.artifacts).chain(&r.checkpoints) {
-                outln!("{verb} {}", p.display());
+            for (stage, kind, bytes) in &r.results {
+                outln!(
+                    "{verb} a result of stage `{stage}` ({kind}), {:.1} MB",
+                    *bytes as f64 / 1e6
+                );
+            }
+            for p in &r.checkpoints {
+                outln!(
+                    "{verb} the checkpoints of an abandoned run: {}",
+                    p.display()
+                );
             }
             outln!(
                 "{verb} {} artifacts and {} abandoned checkpoints ({:.1} MB), {} manifests, {} temporary files",

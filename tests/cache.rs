@@ -354,6 +354,13 @@ fn gc_keeps_what_recorded_runs_use() {
     edit(&p, "views = 2", "views = 5");
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
     // Only the old base partials are unused: the old scans are still the `fine` variant's.
+    let dry = p.run(&["gc", "--dry-run"]);
+    assert!(
+        dry.stdout
+            .contains("would remove a result of stage `partials` (partials)"),
+        "{}",
+        dry.stdout
+    );
     let gc = p.run(&["gc"]);
     assert!(gc.stdout.contains("removed 1 artifacts"), "{}", gc.stdout);
     assert_eq!(p.run(&["verify"]).code, 0);

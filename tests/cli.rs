@@ -14,6 +14,12 @@ fn show_prints_schema_rows_and_machine_formats() {
         "{}",
         stale.stderr
     );
+    let status = p.run(&["status", "p.toml"]);
+    assert!(status.stdout.contains("(cache "), "{}", status.stdout);
+    assert!(
+        !p.path("cache").exists(),
+        "read-only commands create no cache"
+    );
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
     let table = p.run(&["show", "p.toml", "voxels"]);
     assert!(
