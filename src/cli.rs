@@ -52,6 +52,13 @@ enum Command {
         stages: Vec<String>,
         #[arg(long)]
         variant: Option<String>,
+        /// Compute this stage again although it is cached (repeat for more); stages below
+        /// it rerun only if its outputs come out different.
+        #[arg(long)]
+        force: Vec<String>,
+        /// Say what would run, and how long each took last time, without running.
+        #[arg(long)]
+        dry_run: bool,
         /// Stages run at once (default: the number of cores).
         #[arg(long)]
         jobs: Option<usize>,
@@ -225,12 +232,42 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             pipeline,
             stages,
             variant,
+            force,
+            dry_run,
             jobs,
             json,
         } => {
             let (_, mut plan) = load_plan(&pipeline, registry, variant.as_deref())?;
             if !stages.is_empty() {
                 plan = plan.only(&stages)?;
+            }
+            for name in &force {
+                plan.stage_named(name)?;
+            }
+            plan.force = force;
+            if dry_run {
+                let cache = open_read_only_cache(&cli.cache)?;
+                let report = run::status(&plan, &cache);
+                if json {
+                    outln!(
+                        "{}",
+                        serde_json::to_string_pretty(&report).expect("reports serialize")
+                    );
+                } else {
+                    print_report(&report, None);
+                    let stale: Vec<_> = report
+                        .stages
+                        .iter()
+                        .filter(|s| s.state == "stale")
+                        .collect();
+                    let seconds: f64 = stale.iter().map(|s| s.seconds).sum();
+                    outln!(
+                        "would run {} of {} stages (about {seconds:.0} s, from their last runs)",
+                        stale.len(),
+                        report.stages.len()
+                    );
+                }
+                return Ok(ExitCode::SUCCESS);
             }
             let cache = open_cache(&cli.cache)?;
             run_one(&plan, &cache, jobs_or_default(jobs), json)
@@ -740,16 +777,7 @@ fn output_table(
     stage: &str,
     output: Option<&str>,
 ) -> Result<StageOutput, String> {
-    let Some(index) = plan.index_of(stage) else {
-        let names: Vec<&str> = plan.stages.iter().map(|s| s.name.as_str()).collect();
-        let hint = crate::diagnostic::nearest(stage, &names)
-            .map_or(format!("stages: {}", names.join(", ")), |n| {
-                format!("did you mean `{n}`?")
-            });
-        return Err(format!(
-            "error: no stage `{stage}` in this pipeline ({hint})"
-        ));
-    };
+    let index = plan.stage_named(stage)?;
     let manifest = run::fresh_manifest(plan, cache, stage).map_err(|e| format!("error: {e}"))?;
     let name = output
         .map(str::to_string)

@@ -152,6 +152,9 @@ pub struct Plan {
     /// Whether stages were left out ([`Plan::only`]): the run record then keeps what the
     /// last run recorded of them.
     pub partial: bool,
+    /// Stages to compute again although cached (`run --force`); what they feed reruns
+    /// only if their outputs come out different.
+    pub force: Vec<String>,
 }
 
 impl Plan {
@@ -163,23 +166,27 @@ impl Plan {
         self.stages.iter().position(|s| s.name == stage)
     }
 
+    /// The index of stage `name`, or an error naming the nearest stage.
+    pub fn stage_named(&self, name: &str) -> Result<usize, String> {
+        self.index_of(name).ok_or_else(|| {
+            let names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
+            let hint = match crate::diagnostic::nearest(name, &names) {
+                Some(best) => format!("did you mean `{best}`?"),
+                None => format!("its stages are: {}", names.join(", ")),
+            };
+            format!(
+                "error: no stage `{name}` in pipeline `{}`; {hint}",
+                self.pipeline
+            )
+        })
+    }
+
     /// The plan cut down to `targets` and the stages they need, in the same order; an
     /// unknown name is an error with the nearest stage.
     pub fn only(mut self, targets: &[String]) -> Result<Plan, String> {
         let mut needed = vec![false; self.stages.len()];
         for target in targets {
-            let Some(i) = self.index_of(target) else {
-                let names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
-                let hint = match crate::diagnostic::nearest(target, &names) {
-                    Some(best) => format!("did you mean `{best}`?"),
-                    None => format!("its stages are: {}", names.join(", ")),
-                };
-                return Err(format!(
-                    "error: no stage `{target}` in pipeline `{}`; {hint}",
-                    self.pipeline
-                ));
-            };
-            needed[i] = true;
+            needed[self.stage_named(target)?] = true;
         }
         // Stages come in dependency order, so walking back marks every ancestor.
         for i in (0..self.stages.len()).rev() {
@@ -861,6 +868,7 @@ impl PipelineFile {
             },
             stages: ordered,
             partial: false,
+            force: Vec::new(),
         })
     }
 }

@@ -340,10 +340,15 @@ fn execute(
         let r = report("cached", &m, Vec::new(), m.seconds);
         Outcome::Done(Box::new(m), r)
     };
-    if let Some(m) = cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
+    let forced = plan.force.contains(&stage.name);
+    if let Some(m) = (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
         return cached(m);
     }
-    let why = reasons(cache, previous, &stage.name, &parts, &key);
+    let why = if forced {
+        vec!["forced (--force)".to_string()]
+    } else {
+        reasons(cache, previous, &stage.name, &parts, &key)
+    };
     let on_wait = || {
         reporter.line(&format!(
             "[{}] waiting for another run on stage {} (it computes the same key {})",
@@ -356,7 +361,7 @@ fn execute(
         Ok(lock) => lock,
         Err(e) => return Outcome::Failed(e.to_string()),
     };
-    if let Some(m) = cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
+    if let Some(m) = (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
         return cached(m);
     }
 
@@ -668,16 +673,24 @@ fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
             seconds: 0.0,
             summary: Vec::new(),
         };
+        // A stale stage's seconds are those of its last recorded run: what a rerun costs.
+        let last = previous
+            .as_ref()
+            .and_then(|r| r.stages.iter().find(|(n, _)| n == &stage.name))
+            .and_then(|(_, k)| cache.manifest(k));
+        line.seconds = last.as_ref().map_or(0.0, |m| m.seconds);
         match key_parts(plan, stage, &upstream_of(stage, &manifests), cache) {
             Ok(Some((parts, _))) => {
                 let key = parts.key();
-                match cache.manifest(&key).filter(|m| cache.outputs_present(m)) {
+                let forced = plan.force.contains(&stage.name);
+                match (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
                     Some(m) => {
                         line.state = "fresh".into();
                         line.seconds = m.seconds;
                         line.summary = m.summary.clone();
                         manifests[i] = Some(m);
                     }
+                    None if forced => line.reasons = vec!["forced (--force)".into()],
                     None => {
                         line.reasons = reasons(cache, previous.as_ref(), &stage.name, &parts, &key)
                     }
@@ -694,11 +707,7 @@ fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
                     }
                 }
                 // Param changes can be told even before the inputs exist.
-                if let Some(old) = previous
-                    .as_ref()
-                    .and_then(|r| r.stages.iter().find(|(n, _)| n == &stage.name))
-                    .and_then(|(_, k)| cache.manifest(k))
-                {
+                if let Some(old) = &last {
                     line.reasons
                         .extend(param_changes(&old.params, &stage.params));
                 }

@@ -403,3 +403,33 @@ fn a_run_of_named_stages_runs_them_and_what_they_need_and_keeps_the_rest() {
         typo.stderr
     );
 }
+
+#[test]
+fn force_recomputes_one_stage_and_early_cutoff_keeps_the_rest_and_dry_run_runs_nothing() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let forced = p.run(&["run", "p.toml", "--force", "scans", "--json"]);
+    assert_eq!(forced.code, 0, "{}", forced.stderr);
+    assert_eq!(forced.state("scans"), "executed");
+    // The same bytes again: what reads the scans stays cached.
+    assert_eq!(forced.state("partials"), "cached");
+    assert_eq!(forced.state("objects"), "cached");
+
+    edit(&p, "views = 2", "views = 3");
+    let dry = p.run(&["run", "p.toml", "--dry-run"]);
+    assert_eq!(dry.code, 0, "{}", dry.stderr);
+    assert!(
+        dry.stdout.contains("would run 2 of 5 stages"),
+        "{}",
+        dry.stdout
+    );
+    let status = p.run(&["status", "p.toml", "--json"]);
+    assert_eq!(status.state("scans"), "stale", "the dry run ran nothing");
+    let bad = p.run(&["run", "p.toml", "--force", "scan"]);
+    assert!(
+        bad.stderr.contains("did you mean `scans`?"),
+        "{}",
+        bad.stderr
+    );
+}
