@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The quickstart's reconstruction results over several seeds: each seed draws other
 # objects, another split and other initial weights. Runs `metrics` (and what it needs) of
-# the base and of the `paper_rgan` variant per seed, then prints mean ± standard deviation
-# of IoU per method, split and view count.
+# the base and of each variant in $VARIANTS (default: paper_rgan) per seed, then prints
+# mean ± standard deviation of IoU per method, split and view count.
 #
 #   bench/quickstart_seeds.sh [SEED…]      (default: 7 8 9; about 5 minutes a seed on 2 cores)
 set -euo pipefail
@@ -15,7 +15,7 @@ cache=${VOLGRASP_CACHE:-cache}
 for seed in "${seeds[@]}"; do
   file="$work/quickstart_seed$seed.toml"
   sed "s/^seed = .*/seed = $seed/" pipelines/quickstart.toml > "$file"
-  for variant in base paper_rgan; do
+  for variant in base ${VARIANTS:-paper_rgan}; do
     "$bin" --cache "$cache" run "$file" metrics --variant "$variant" > /dev/null
     "$bin" --cache "$cache" show "$file" metrics --variant "$variant" --output by_category --format csv \
       | sed "s/^/$seed,$variant,/" >> "$work/all.csv"
@@ -33,9 +33,9 @@ for r in rows:
     d = dict(zip(header, r[2:]))
     if d["category"] != "all":
         continue
-    method = d["method"] + (" (paper_rgan)" if r[1] == "paper_rgan" and d["method"] == "rgan" else "")
-    if r[1] == "paper_rgan" and d["method"] != "rgan":
-        continue  # the baselines are the same in both variants
+    if r[1] != "base" and d["method"] != "rgan":
+        continue  # the baselines are the same in every variant
+    method = d["method"] + (f" ({r[1]})" if r[1] != "base" else "")
     cells[(d["split"], method, int(d["views"]))].append(100 * float(d["iou"]))
 views = sorted({k[2] for k in cells})
 print(f"mean IoU % ± standard deviation over seeds {', '.join(sys.argv[2:])}")

@@ -247,26 +247,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             plan.force = force;
             if dry_run {
                 let cache = open_read_only_cache(&cli.cache)?;
-                let report = run::status(&plan, &cache);
-                if json {
-                    outln!(
-                        "{}",
-                        serde_json::to_string_pretty(&report).expect("reports serialize")
-                    );
-                } else {
-                    print_report(&report, None);
-                    let stale: Vec<_> = report
-                        .stages
-                        .iter()
-                        .filter(|s| s.state == "stale")
-                        .collect();
-                    let seconds: f64 = stale.iter().map(|s| s.seconds).sum();
-                    outln!(
-                        "would run {} of {} stages (about {seconds:.0} s, from their last runs)",
-                        stale.len(),
-                        report.stages.len()
-                    );
-                }
+                print_status(&run::status(&plan, &cache), json, &cli.cache, true);
                 return Ok(ExitCode::SUCCESS);
             }
             let cache = open_cache(&cli.cache)?;
@@ -372,16 +353,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
             let cache = open_read_only_cache(&cli.cache)?;
-            let report = run::status(&plan, &cache);
-            if json {
-                outln!(
-                    "{}",
-                    serde_json::to_string_pretty(&report).expect("reports serialize")
-                );
-            } else {
-                print_report(&report, None);
-                outln!("(cache {})", cli.cache.display());
-            }
+            print_status(&run::status(&plan, &cache), json, &cli.cache, false);
             Ok(ExitCode::SUCCESS)
         }
         Command::Check { pipeline } => {
@@ -560,6 +532,30 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// `status`, or `run --dry-run`, which also adds up what would run.
+fn print_status(report: &Report, json: bool, cache: &Path, dry_run: bool) {
+    if json {
+        let text = serde_json::to_string_pretty(report).expect("reports serialize");
+        outln!("{text}");
+        return;
+    }
+    print_report(report, None);
+    if dry_run {
+        let stale: Vec<_> = report
+            .stages
+            .iter()
+            .filter(|s| s.state == "stale")
+            .collect();
+        outln!(
+            "would run {} of {} stages (about {:.0} s, from their last runs)",
+            stale.len(),
+            report.stages.len(),
+            stale.iter().map(|s| s.seconds).sum::<f64>()
+        );
+    }
+    outln!("(cache {})", cache.display());
 }
 
 /// A pipeline file, checked as a whole (every variant).

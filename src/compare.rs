@@ -127,36 +127,14 @@ impl Comparison {
                 let table: Vec<Vec<String>> = std::iter::once(header)
                     .chain(self.rows.iter().map(cells))
                     .collect();
-                let widths: Vec<usize> = (0..table[0].len())
-                    .map(|c| {
-                        table
-                            .iter()
-                            .map(|l| l[c].chars().count())
-                            .max()
-                            .unwrap_or(0)
-                    })
-                    .collect();
                 // Params first, then a blank line, then the metrics.
                 let first_metric = self.rows.iter().position(|r| r.kind == RowKind::Metric);
                 let mut out = String::new();
-                for (i, line) in table.iter().enumerate() {
+                for (i, line) in volgrasp_api::aligned(&table).iter().enumerate() {
                     if i > 1 && first_metric == Some(i - 1) {
                         out += "\n";
                     }
-                    let padded: Vec<String> = line
-                        .iter()
-                        .zip(&widths)
-                        .enumerate()
-                        .map(|(c, (cell, w))| {
-                            let pad = w - cell.chars().count();
-                            if c == 0 {
-                                format!("{cell}{}", " ".repeat(pad))
-                            } else {
-                                format!("{}{cell}", " ".repeat(pad))
-                            }
-                        })
-                        .collect();
-                    out += padded.join("  ").trim_end();
+                    out += line;
                     out += "\n";
                 }
                 out

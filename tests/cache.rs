@@ -18,18 +18,10 @@ fn reruns_execute_exactly_what_changed() {
     p.write("p.toml", SMALL);
     let first = p.run(&["run", "p.toml", "--json"]);
     assert_eq!(first.code, 0, "{}", first.stderr);
-    assert!(
-        first.states().iter().all(|(_, s)| s == "executed"),
-        "{:?}",
-        first.states()
-    );
+    first.assert_all("executed");
 
     let second = p.run(&["run", "p.toml", "--json"]);
-    assert!(
-        second.states().iter().all(|(_, s)| s == "cached"),
-        "{:?}",
-        second.states()
-    );
+    second.assert_all("cached");
 
     // Writing a default explicitly changes no key.
     edit(
@@ -38,11 +30,7 @@ fn reruns_execute_exactly_what_changed() {
         "size = 16\nextent_m = 0.32\nbox = \"fixed\"",
     );
     let explicit = p.run(&["run", "p.toml", "--json"]);
-    assert!(
-        explicit.states().iter().all(|(_, s)| s == "cached"),
-        "{:?}",
-        explicit.states()
-    );
+    explicit.assert_all("cached");
 
     // One param: that stage and its descendants, nothing else.
     edit(&p, "views = 2", "views = 4");
@@ -337,7 +325,7 @@ fn two_concurrent_runs_on_one_cache_both_succeed() {
     assert!(executed("scans") <= 1);
     assert_eq!(p.run(&["verify"]).code, 0);
     let again = p.run(&["run", "p.toml", "--json"]);
-    assert!(again.states().iter().all(|(_, s)| s == "cached"));
+    again.assert_all("cached");
 }
 
 #[test]
@@ -365,7 +353,7 @@ fn gc_keeps_what_recorded_runs_use() {
     assert!(gc.stdout.contains("removed 1 artifacts"), "{}", gc.stdout);
     assert_eq!(p.run(&["verify"]).code, 0);
     let after = p.run(&["run", "p.toml", "--json"]);
-    assert!(after.states().iter().all(|(_, s)| s == "cached"));
+    after.assert_all("cached");
     let variant = p.run(&["run", "p.toml", "--variant", "three_views", "--json"]);
     assert!(
         variant.states().iter().all(|(_, s)| s == "cached"),
@@ -389,11 +377,7 @@ fn a_run_of_named_stages_runs_them_and_what_they_need_and_keeps_the_rest() {
     assert_eq!(p.run(&["run", "p.toml", "split"]).code, 0);
     assert_eq!(p.run(&["gc"]).code, 0);
     let again = p.run(&["run", "p.toml", "--json"]);
-    assert!(
-        again.states().iter().all(|(_, s)| s == "cached"),
-        "{:?}",
-        again.states()
-    );
+    again.assert_all("cached");
 
     let typo = p.run(&["run", "p.toml", "voxel"]);
     assert_ne!(typo.code, 0);

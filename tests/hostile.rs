@@ -239,11 +239,7 @@ fn an_edited_copy_with_the_same_name_does_not_orphan_the_originals_results() {
     assert_eq!(p.run(&["run", "copy/p.toml"]).code, 0);
     assert_eq!(p.run(&["gc"]).code, 0);
     let again = p.run(&["run", "p.toml", "--json"]);
-    assert!(
-        again.states().iter().all(|(_, s)| s == "cached"),
-        "{:?}",
-        again.states()
-    );
+    again.assert_all("cached");
 }
 
 #[test]

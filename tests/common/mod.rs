@@ -23,6 +23,16 @@ impl Ran {
     }
 
     /// stage name → state, from a `--json` run or status.
+    /// Asserts that every stage of a `--json` run or status is in `state`.
+    #[allow(dead_code)] // not every test binary uses it
+    pub fn assert_all(&self, state: &str) {
+        let states = self.states();
+        assert!(
+            states.iter().all(|(_, s)| s == state),
+            "not all {state}: {states:?}"
+        );
+    }
+
     pub fn states(&self) -> Vec<(String, String)> {
         self.json()["stages"]
             .as_array()

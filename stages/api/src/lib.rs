@@ -12,7 +12,7 @@ mod table;
 pub use arrow_array;
 pub use arrow_schema;
 pub use context::{Context, Progress, ProgressSink};
-pub use table::{Inputs, Outputs, TableBuilder, column, list_column, list_values};
+pub use table::{Inputs, Outputs, TableBuilder, aligned, column, list_column, list_values};
 
 use std::path::{Path, PathBuf};
 

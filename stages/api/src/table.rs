@@ -166,3 +166,36 @@ pub fn list_values<T: arrow_array::ArrowPrimitiveType>(
     let (start, end) = (offsets[row] as usize, offsets[row + 1] as usize);
     Ok(&values.values()[start..end])
 }
+
+/// `rows` as lines of aligned text: the first column left-aligned (labels), the others
+/// right-aligned (numbers), two spaces apart.
+pub fn aligned(rows: &[Vec<String>]) -> Vec<String> {
+    let columns = rows.iter().map(Vec::len).max().unwrap_or(0);
+    let widths: Vec<usize> = (0..columns)
+        .map(|c| {
+            rows.iter()
+                .filter_map(|r| r.get(c))
+                .map(|cell| cell.chars().count())
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    rows.iter()
+        .map(|row| {
+            let cells: Vec<String> = row
+                .iter()
+                .zip(&widths)
+                .enumerate()
+                .map(|(c, (cell, &w))| {
+                    let pad = " ".repeat(w - cell.chars().count());
+                    if c == 0 {
+                        format!("{cell}{pad}")
+                    } else {
+                        format!("{pad}{cell}")
+                    }
+                })
+                .collect();
+            cells.join("  ").trim_end().to_string()
+        })
+        .collect()
+}

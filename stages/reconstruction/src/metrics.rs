@@ -471,30 +471,7 @@ fn summary(rows: &[Row], groups: &BTreeMap<GroupKey, Vec<&Row>>, table_views: u3
             add(format!("mean ({split})"), "all");
         }
     }
-    let widths: Vec<usize> = (0..table[0].len())
-        .map(|c| {
-            table
-                .iter()
-                .map(|l| l[c].chars().count())
-                .max()
-                .unwrap_or(0)
-        })
-        .collect();
-    for line in table {
-        let cells: Vec<String> = line
-            .iter()
-            .zip(&widths)
-            .enumerate()
-            .map(|(c, (cell, &w))| {
-                if c == 0 {
-                    format!("{cell:w$}")
-                } else {
-                    format!("{cell:>w$}")
-                }
-            })
-            .collect();
-        lines.push(cells.join("  "));
-    }
+    lines.extend(volgrasp_api::aligned(&table));
     lines
 }
 

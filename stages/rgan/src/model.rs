@@ -319,10 +319,11 @@ impl Decoder {
         };
         let mut output = conv([last + extra, 1], 3, 1, device);
         output.bias = Some(Param::from_tensor(Tensor::full([1], -2.0, device)));
-        if c.observations {
+        if c.observations && c.free_space {
             // Start from the carved hull: its voxel adds +4 to the −2 of the bias, so the
             // untrained network already answers what carving does, and training learns
-            // the corrections (the hidden concavities carving cannot see).
+            // the corrections (the hidden concavities carving cannot see). Without free
+            // space the hull is every voxel, and is no place to start from.
             let weight = output.weight.val();
             let shape = weight.dims();
             let mut values = weight.into_data().try_to_vec::<f32>().expect("f32 weights");
