@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The quickstart's reconstruction results over several seeds: each seed draws other
 # objects, another split and other initial weights. Runs `metrics` (and what it needs) of
-# the base and of each variant in $VARIANTS (default: paper_rgan) per seed, then prints
-# mean ± standard deviation of IoU per method, split and view count.
+# the base and of each variant in $VARIANTS (default: with_discriminator paper_rgan) per
+# seed, then prints mean ± standard deviation of IoU per method, split and view count.
 #
-#   bench/quickstart_seeds.sh [SEED…]      (default: 7 8 9; about 5 minutes a seed on 2 cores)
+#   bench/quickstart_seeds.sh [SEED…]      (default: 7 8 9; about 7 minutes a seed on 2 cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -gt 0 ]; then seeds=("$@"); else seeds=(7 8 9); fi
@@ -15,7 +15,7 @@ cache=${VOLGRASP_CACHE:-cache}
 for seed in "${seeds[@]}"; do
   file="$work/quickstart_seed$seed.toml"
   sed "s/^seed = .*/seed = $seed/" pipelines/quickstart.toml > "$file"
-  for variant in base ${VARIANTS:-paper_rgan}; do
+  for variant in base ${VARIANTS:-with_discriminator paper_rgan}; do
     "$bin" --cache "$cache" run "$file" metrics --variant "$variant" > /dev/null
     "$bin" --cache "$cache" show "$file" metrics --variant "$variant" --output by_category --format csv \
       | sed "s/^/$seed,$variant,/" >> "$work/all.csv"

@@ -417,3 +417,19 @@ fn force_recomputes_one_stage_and_early_cutoff_keeps_the_rest_and_dry_run_runs_n
         bad.stderr
     );
 }
+
+#[test]
+fn gc_and_verify_beside_a_running_run_delete_nothing_and_find_nothing_bad() {
+    let p = Project::new();
+    let child = run_until_scans_start(&p);
+    // gc refuses while a run holds the cache; verify reads beside it.
+    let gc = p.run(&["gc"]);
+    assert_ne!(gc.code, 0, "gc must not run beside a run");
+    assert!(gc.stderr.contains("in use"), "{}", gc.stderr);
+    let verify = p.run(&["verify"]);
+    assert_eq!(verify.code, 0, "{}{}", verify.stdout, verify.stderr);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(p.run(&["verify"]).code, 0);
+    p.run(&["run", "p.toml", "--json"]).assert_all("cached");
+}

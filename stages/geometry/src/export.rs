@@ -9,9 +9,12 @@ use fast_surface_nets::{SurfaceNetsBuffer, surface_nets};
 use crate::grid::{GridSpec, VoxelGrid};
 use crate::mesh::Mesh;
 
-/// The boundary of the occupied voxels as a smooth triangle mesh in metres (naive surface
-/// nets on the occupancy, padded by one empty voxel so the surface closes).
+/// The boundary of the occupied voxels as a smooth, closed, manifold triangle mesh in metres
+/// (naive surface nets on the occupancy, padded by one empty voxel so the surface closes).
+/// Two voxels that touch only along an edge would give four faces on one mesh edge, so
+/// such contacts are first joined by occupying one voxel beside them (see [`joined`]).
 pub fn grid_to_mesh(grid: &VoxelGrid, spec: &GridSpec) -> Mesh {
+    let grid = &joined(grid);
     let m = grid.size() as u32;
     let padded = m + 2;
     let shape = RuntimeShape::<u32, 3>::new([padded, padded, padded]);
@@ -39,6 +42,44 @@ pub fn grid_to_mesh(grid: &VoxelGrid, spec: &GridSpec) -> Mesh {
         mesh.flip();
     }
     mesh
+}
+
+/// `grid` with every edge-only contact joined: wherever a 2×2 square of voxels (in any
+/// axis plane) holds two occupied voxels on one diagonal and two empty ones on the other,
+/// the first empty one becomes occupied. Repeated until none is left, since a filled voxel
+/// can make a new such square; each pass only adds voxels, so it ends.
+fn joined(grid: &VoxelGrid) -> VoxelGrid {
+    let m = grid.size();
+    let mut out = grid.clone();
+    // The two in-plane axes of each square's plane, and the axis across it.
+    let planes = [(0, 1, 2), (1, 2, 0), (2, 0, 1)];
+    let mut changed = true;
+    while changed {
+        changed = false;
+        for &(u, v, w) in &planes {
+            for a in 0..m.saturating_sub(1) {
+                for b in 0..m.saturating_sub(1) {
+                    for c in 0..m {
+                        let at = |du: usize, dv: usize| {
+                            let mut p = [0; 3];
+                            (p[u], p[v], p[w]) = (a + du, b + dv, c);
+                            p
+                        };
+                        let corners = [at(0, 0), at(1, 1), at(1, 0), at(0, 1)];
+                        let full = corners.map(|[x, y, z]| out.get(x, y, z));
+                        let diagonal = (full[0] && full[1] && !full[2] && !full[3])
+                            || (!full[0] && !full[1] && full[2] && full[3]);
+                        if diagonal {
+                            let [x, y, z] = if full[0] { corners[2] } else { corners[0] };
+                            out.set(x, y, z);
+                            changed = true;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Writes a grid as `.binvox` (run-length encoded; x slowest, then z, then y fastest).
@@ -97,6 +138,32 @@ pub fn write_depth_png(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn any_grid_exports_a_closed_manifold_mesh() {
+        // Random grids are full of voxels that touch only along an edge or at a corner.
+        let mut state = 7u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) as usize
+        };
+        let spec = GridSpec::centred(8, 0.8);
+        for density in [10, 30, 50] {
+            let mut grid = VoxelGrid::new(8);
+            for _ in 0..density * 5 {
+                grid.set(next() % 8, next() % 8, next() % 8);
+            }
+            let mesh = grid_to_mesh(&grid, &spec);
+            assert!(!mesh.triangles.is_empty());
+            // Every edge in exactly two triangles: closed, and no edge shared by four.
+            assert_eq!(mesh.boundary_edges(), 0, "density {density}");
+            // Joining only adds voxels, next to the ones there were.
+            let joined = joined(&grid);
+            assert!(grid.occupied().all(|[x, y, z]| joined.get(x, y, z)));
+        }
+    }
 
     #[test]
     fn cube_of_voxels_exports_closed_mesh_and_binvox() {
