@@ -16,7 +16,10 @@ use crate::mesh::Mesh;
 pub fn grid_to_mesh(grid: &VoxelGrid, spec: &GridSpec) -> Mesh {
     let grid = &joined(grid);
     let m = grid.size() as u32;
-    let padded = m + 2;
+    // One empty layer before the grid and two after: surface nets makes no faces on the
+    // far boundary of its region (so that chunks can be stitched), and a surface there
+    // would stay open.
+    let padded = m + 3;
     let shape = RuntimeShape::<u32, 3>::new([padded, padded, padded]);
     let mut field = vec![1.0f32; shape.size() as usize];
     for [x, y, z] in grid.occupied() {
