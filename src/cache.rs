@@ -47,7 +47,7 @@ const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow
 
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
-    #[error("{path}: {source}")]
+    #[error("{path}: {source}{}", full_disk_hint(source))]
     Io { path: String, source: io::Error },
     #[error("artifact {path} is missing")]
     Missing { path: String },
@@ -63,6 +63,16 @@ pub enum CacheError {
 /// lowercase hex digits. Anything else read from disk is refused before it names a file.
 pub fn is_hash(s: &str) -> bool {
     s.len() == 64 && s.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
+}
+
+/// What to do when the cache's disk is full: the error alone names only a temporary file.
+fn full_disk_hint(e: &io::Error) -> &'static str {
+    if e.kind() == io::ErrorKind::StorageFull {
+        "; the cache's disk is full: free space (`volgrasp gc` removes unused results) or \
+         move the cache to a larger disk with --cache, then run again to resume"
+    } else {
+        ""
+    }
 }
 
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> CacheError + '_ {
