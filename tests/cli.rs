@@ -274,3 +274,13 @@ fn compare_puts_variants_side_by_side_and_diff_names_what_differs() {
     ]);
     assert!(md.stdout.starts_with("|  | base | fine |"), "{}", md.stdout);
 }
+
+#[test]
+fn the_shipped_pipelines_check_clean() {
+    let p = Project::new();
+    for name in ["quickstart", "paper", "ablation"] {
+        let file = format!("{}/pipelines/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+        let r = p.run(&["check", &file]);
+        assert_eq!(r.code, 0, "{name}: {}", r.stderr);
+    }
+}
