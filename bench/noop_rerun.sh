@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# No-op rerun of a 20-stage chain: volgrasp vs DVC, side by side on this machine.
+# No-op rerun of a 20-stage chain: volgrasp vs GNU make and DVC, side by side on this
+# machine (`volgrasp --version` is the process start alone).
 # Installs DVC into bench/.venv (not needed by CI). Usage: bash bench/noop_rerun.sh
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -42,8 +43,18 @@ walls.sort(); cpus.sort()
 print(f"{walls[5]*1000:8.1f} ms wall  {cpus[5]:6.3f} s CPU")
 PY
 }
+# GNU make: the floor, 20 files in a chain, each made from the previous one.
+mkdir "$work/make"
+{
+  echo "all: out19"; printf 'out0:\n\techo 0 > out0\n'
+  for i in $(seq 1 19); do printf 'out%d: out%d\n\tcat out%d > out%d\n' "$i" $((i - 1)) $((i - 1)) "$i"; done
+} > "$work/make/Makefile"
+make -s -C "$work/make" > /dev/null
+
 echo "no-op rerun, 20-stage chain (median of 11):"
 printf '  volgrasp           '; measure "$root/target/release/volgrasp" run "$work/chain20.toml" --cache "$work/vg-cache"
+printf '  volgrasp --version '; measure "$root/target/release/volgrasp" --version
+printf '  make               '; measure make -s -C "$work/make"
 printf '  dvc repro          '; measure "$root/bench/.venv/bin/dvc" repro -q
 cd "$root"
 printf '  volgrasp paper.toml'; measure "$root/target/release/volgrasp" run pipelines/paper.toml --cache "${PAPER_CACHE:-cache}"

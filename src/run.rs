@@ -320,26 +320,7 @@ fn execute(
             seconds,
             summary: manifest.summary.clone(),
         };
-    let cached = |m: Manifest| {
-        if !m.warnings.is_empty() {
-            let first = m.warnings[0].chars().take(160).collect::<String>();
-            let more = match m.warnings.len() {
-                1 => String::new(),
-                n => format!(" (and {} more)", n - 1),
-            };
-            reporter.line(&format!(
-                "warning: [{}] (cached) {first}{}{more}",
-                stage.name,
-                if first.len() < m.warnings[0].len() {
-                    "…"
-                } else {
-                    ""
-                }
-            ));
-        }
-        let r = report("cached", &m, Vec::new(), m.seconds);
-        Outcome::Done(Box::new(m), r)
-    };
+    let cached = |m: Manifest| cached_outcome(stage, &key, m, reporter);
     let forced = plan.force.contains(&stage.name);
     if let Some(m) = (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
         return cached(m);
@@ -456,6 +437,52 @@ fn execute(
     Outcome::Done(Box::new(manifest), r)
 }
 
+/// What a stage found in the cache reports, saying its stored warnings again, briefly.
+fn cached_outcome(stage: &PlannedStage, key: &str, m: Manifest, reporter: &Reporter) -> Outcome {
+    if let Some(first) = m.warnings.first() {
+        let short: String = first.chars().take(160).collect();
+        let cut = if short.len() < first.len() { "…" } else { "" };
+        let more = match m.warnings.len() {
+            1 => String::new(),
+            n => format!(" (and {} more)", n - 1),
+        };
+        reporter.line(&format!(
+            "warning: [{}] (cached) {short}{cut}{more}",
+            stage.name
+        ));
+    }
+    let report = StageReport {
+        name: stage.name.clone(),
+        kind: stage.kind.clone(),
+        key: Some(key.to_string()),
+        state: "cached".into(),
+        reasons: Vec::new(),
+        seconds: m.seconds,
+        summary: m.summary.clone(),
+    };
+    Outcome::Done(Box::new(m), report)
+}
+
+/// The stage's outcome if its result is already in the cache (the common case of a
+/// rerun), found without a thread of its own; `None` when it must run, or when finding
+/// out needs the full path of `execute` (an error to report, a forced stage).
+fn already_cached(
+    plan: &Plan,
+    index: usize,
+    upstream: &Upstream,
+    cache: &Cache,
+    reporter: &Reporter,
+) -> Option<Outcome> {
+    let stage = &plan.stages[index];
+    if plan.force.contains(&stage.name) {
+        return None;
+    }
+    let (parts, _) = key_parts(plan, stage, upstream, cache).ok()??;
+    let key = parts.key();
+    let m = cache.manifest(&key).filter(|m| cache.outputs_present(m))?;
+    Some(cached_outcome(stage, &key, m, reporter))
+}
+
 /// The pipeline file as run records name it: its canonical path, so that the same file
 /// reached by another relative path finds its records.
 fn record_file(plan: &Plan) -> String {
@@ -524,6 +551,13 @@ pub fn run(
                         status[i] = Status::Running;
                         running += 1;
                         let upstream = upstream_of(&plan.stages[i], &manifests);
+                        let found = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                            already_cached(plan, i, &upstream, cache, reporter)
+                        }));
+                        if let Ok(Some(outcome)) = found {
+                            let _ = tx.send((i, outcome));
+                            continue;
+                        }
                         let (tx, previous) = (tx.clone(), previous.as_ref());
                         scope.spawn(move || {
                             // A panicking stage fails alone: its lock is released as the

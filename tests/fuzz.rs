@@ -15,10 +15,17 @@ use volgrasp::pipeline::PipelineFile;
 use volgrasp::progress::Reporter;
 use volgrasp::{Registry, run};
 
+/// A fixed seed, so the suite is the same test on every run (set PROPTEST_RNG_SEED to
+/// explore others: `PROPTEST_RNG_SEED=123 cargo test --test fuzz`).
 fn config(cases: u32) -> ProptestConfig {
+    let seed = std::env::var("PROPTEST_RNG_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20261216);
     ProptestConfig {
         cases,
         failure_persistence: None,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(seed),
         ..ProptestConfig::default()
     }
 }
@@ -143,10 +150,13 @@ fn read_mesh_bytes(extension: &str, bytes: &[u8]) {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join(format!("m.{extension}"));
     std::fs::write(&path, bytes).unwrap();
-    if let Ok(mesh) = volgrasp_geometry::io::read_mesh(&path) {
-        assert!(mesh.vertices.iter().flatten().all(|c| c.is_finite()));
+    // What `objects` does with a file: read it, then repair what it holds.
+    if let Ok(mut mesh) = volgrasp_geometry::io::read_mesh(&path) {
+        mesh.repair();
         let n = mesh.vertices.len();
         assert!(mesh.triangles.iter().flatten().all(|&i| (i as usize) < n));
+        let used = |i: u32| mesh.vertices[i as usize];
+        assert!((mesh.triangles.iter().flatten()).all(|&i| used(i).iter().all(|c| c.is_finite())));
     }
 }
 
