@@ -56,5 +56,9 @@ printf '  volgrasp           '; measure "$root/target/release/volgrasp" run "$wo
 printf '  volgrasp --version '; measure "$root/target/release/volgrasp" --version
 printf '  make               '; measure make -s -C "$work/make"
 printf '  dvc repro          '; measure "$root/bench/.venv/bin/dvc" repro -q
-cd "$root"
-printf '  volgrasp paper.toml'; measure "$root/target/release/volgrasp" run pipelines/paper.toml --cache "${PAPER_CACHE:-cache}"
+# The paper pipeline's no-op, only on a cache that already holds its run (a cold one would
+# run it: hours): PAPER_CACHE=DIR bash bench/noop_rerun.sh
+if [ -n "${PAPER_CACHE:-}" ]; then
+  cd "$root"
+  printf '  volgrasp paper.toml'; measure "$root/target/release/volgrasp" run pipelines/paper.toml --cache "$PAPER_CACHE"
+fi
