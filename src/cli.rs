@@ -774,7 +774,19 @@ fn output_table(
     output: Option<&str>,
 ) -> Result<StageOutput, String> {
     let index = plan.stage_named(stage)?;
-    let manifest = run::fresh_manifest(plan, cache, stage).map_err(|e| format!("error: {e}"))?;
+    let manifest = match run::fresh_manifest(plan, cache, stage) {
+        Ok(m) => m,
+        // After an edit upstream, the last result is still worth seeing, said to be stale.
+        Err(e) => match run::last_recorded_manifest(plan, cache, stage) {
+            Some(m) => {
+                errln!(
+                    "note: `{stage}` is stale (its inputs or params changed since); this is the result of its last recorded run"
+                );
+                m
+            }
+            None => return Err(format!("error: {e}")),
+        },
+    };
     let name = output
         .map(str::to_string)
         .unwrap_or_else(|| plan.stages[index].stage.outputs()[0].name.to_string());

@@ -772,6 +772,14 @@ pub fn fresh_manifest(plan: &Plan, cache: &Cache, stage: &str) -> Result<Manifes
     })
 }
 
+/// The result the last recorded run of this variant computed for `stage`, whatever has
+/// changed since, if it is still in the cache.
+pub fn last_recorded_manifest(plan: &Plan, cache: &Cache, stage: &str) -> Option<Manifest> {
+    let record = cache.read_run(&plan.pipeline, &record_file(plan), plan.variant_label())?;
+    let (_, key) = record.stages.iter().find(|(name, _)| name == stage)?;
+    cache.manifest(key).filter(|m| cache.outputs_present(m))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -284,3 +284,24 @@ fn the_shipped_pipelines_check_clean() {
         assert_eq!(r.code, 0, "{name}: {}", r.stderr);
     }
 }
+
+#[test]
+fn show_gives_the_last_result_of_a_stale_stage_and_says_so() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    p.write("p.toml", &SMALL.replace("views = 2", "views = 4"));
+    let stale = p.run(&["show", "p.toml", "scans", "--format", "json"]);
+    assert_eq!(stale.code, 0, "{}", stale.stderr);
+    assert!(
+        stale.stderr.contains("`scans` is stale"),
+        "{}",
+        stale.stderr
+    );
+    let rows: serde_json::Value = serde_json::from_str(&stale.stdout).unwrap();
+    assert_eq!(
+        rows.as_array().unwrap().len(),
+        6 * 2,
+        "the 2-view scans of the last run"
+    );
+}
