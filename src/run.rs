@@ -741,10 +741,16 @@ fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
                     }
                 }
                 // Param changes can be told even before the inputs exist.
-                if let Some(old) = &last {
-                    line.reasons
-                        .extend(param_changes(&old.params, &stage.params));
+                let changes = last
+                    .as_ref()
+                    .map(|old| param_changes(&old.params, &stage.params))
+                    .unwrap_or_default();
+                if changes.is_empty() && last.is_some() {
+                    line.reasons.push(
+                        "may stay cached: it reruns only if those inputs come out different".into(),
+                    );
                 }
+                line.reasons.extend(changes);
             }
             Err(e) => line.reasons.push(e),
         }

@@ -433,3 +433,25 @@ fn gc_and_verify_beside_a_running_run_delete_nothing_and_find_nothing_bad() {
     assert_eq!(p.run(&["verify"]).code, 0);
     p.run(&["run", "p.toml", "--json"]).assert_all("cached");
 }
+
+#[test]
+fn status_tells_a_stage_that_will_rerun_from_one_that_may_stay_cached() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    edit(&p, "views = 2", "views = 3");
+    let status = p.run(&["status", "p.toml", "--json"]);
+    let reasons = |stage: &str| -> String {
+        let stages = status.json()["stages"].as_array().unwrap().clone();
+        let s = stages.iter().find(|s| s["name"] == stage).unwrap().clone();
+        s["reasons"].to_string()
+    };
+    assert!(reasons("scans").contains("param `views` changed from 2 to 3"));
+    assert!(!reasons("scans").contains("may stay cached"));
+    // The partials read the scans: if they came out the same, nothing below would rerun.
+    assert!(
+        reasons("partials").contains("may stay cached"),
+        "{}",
+        reasons("partials")
+    );
+}
