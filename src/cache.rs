@@ -208,10 +208,7 @@ impl Cache {
     /// The cache at `root`, created if absent. A folder that holds other things and is not
     /// a volgrasp cache is refused rather than filled.
     pub fn open(root: &Path) -> Result<Cache, CacheError> {
-        let is_new = fs::read_dir(root).map_or(true, |mut d| d.next().is_none());
-        if !is_new && !is_cache(root) {
-            return Err(not_a_cache(root));
-        }
+        let cache = Cache::open_read_only(root)?;
         // The marker first: a run starting beside this one then sees a cache, never a
         // folder that is being filled without one.
         fs::create_dir_all(root).map_err(io_err(root))?;
@@ -226,10 +223,7 @@ impl Cache {
         if !readme.exists() {
             let _ = fs::write(&readme, README);
         }
-        Ok(Cache {
-            root: Arc::new(root.to_path_buf()),
-            files: Arc::new(FileIndex::new(root.join(FILE_INDEX))),
-        })
+        Ok(cache)
     }
 
     /// The cache at `root` for commands that only read it (`status`, `show`, `export`):

@@ -70,17 +70,33 @@ struct Entry {
 /// The memo of one cache, loaded on first use and written back by [`FileIndex::save`].
 pub struct FileIndex {
     path: PathBuf,
-    entries: Mutex<Option<BTreeMap<PathBuf, Entry>>>,
-    changed: Mutex<bool>,
+    memo: Mutex<Memo>,
+}
+
+#[derive(Default)]
+struct Memo {
+    /// Loaded on first use.
+    entries: Option<BTreeMap<PathBuf, Entry>>,
+    /// Whether it learned something since it was loaded or saved.
+    changed: bool,
+}
+
+impl Memo {
+    fn entries(&mut self, path: &Path) -> &mut BTreeMap<PathBuf, Entry> {
+        self.entries.get_or_insert_with(|| load(path))
+    }
 }
 
 impl FileIndex {
     pub fn new(path: PathBuf) -> FileIndex {
         FileIndex {
             path,
-            entries: Mutex::new(None),
-            changed: Mutex::new(false),
+            memo: Mutex::new(Memo::default()),
         }
+    }
+
+    fn memo(&self) -> std::sync::MutexGuard<'_, Memo> {
+        self.memo.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// The blake3 hash (hex) of the contents of `file`, from the memo when its stat is
@@ -88,14 +104,10 @@ impl FileIndex {
     pub fn hash(&self, file: &Path) -> std::io::Result<String> {
         let stat = Stat::of(&std::fs::metadata(file)?);
         let key = std::path::absolute(file)?;
+        if let Some(entry) = self.memo().entries(&self.path).get(&key)
+            && entry.stat == stat
         {
-            let mut entries = self.entries.lock().unwrap_or_else(|e| e.into_inner());
-            let entries = entries.get_or_insert_with(|| load(&self.path));
-            if let Some(entry) = entries.get(&key)
-                && entry.stat == stat
-            {
-                return Ok(entry.blake3.clone());
-            }
+            return Ok(entry.blake3.clone());
         }
         let hashed_at = nanos(SystemTime::now()).unwrap_or(0);
         let blake3 = blake3::hash(&std::fs::read(file)?).to_hex().to_string();
@@ -104,15 +116,13 @@ impl FileIndex {
         let settled =
             hashed_at - after.modified_ns.max(after.changed_ns) > RACY_SECONDS * 1_000_000_000;
         if after == stat && settled {
-            let mut entries = self.entries.lock().unwrap_or_else(|e| e.into_inner());
-            entries.get_or_insert_with(BTreeMap::new).insert(
-                key,
-                Entry {
-                    stat,
-                    blake3: blake3.clone(),
-                },
-            );
-            *self.changed.lock().unwrap_or_else(|e| e.into_inner()) = true;
+            let mut memo = self.memo();
+            let entry = Entry {
+                stat,
+                blake3: blake3.clone(),
+            };
+            memo.entries(&self.path).insert(key, entry);
+            memo.changed = true;
         }
         Ok(blake3)
     }
@@ -120,18 +130,15 @@ impl FileIndex {
     /// Writes the memo back if it learned anything, through `write` (the cache's atomic
     /// write). Files that no longer exist are dropped from it.
     pub fn save(&self, write: impl FnOnce(&Path, &[u8]) -> std::io::Result<()>) {
-        let mut changed = self.changed.lock().unwrap_or_else(|e| e.into_inner());
-        if !*changed {
+        let mut memo = self.memo();
+        if !memo.changed {
             return;
         }
-        let mut entries = self.entries.lock().unwrap_or_else(|e| e.into_inner());
-        let Some(entries) = entries.as_mut() else {
-            return;
-        };
+        let entries = memo.entries(&self.path);
         entries.retain(|path, _| path.exists());
         let bytes = serde_json::to_vec(&*entries).expect("the index serializes");
         if write(&self.path, &bytes).is_ok() {
-            *changed = false;
+            memo.changed = false;
         }
     }
 }
@@ -163,7 +170,7 @@ mod tests {
 
         let reloaded = FileIndex::new(dir.path().join("index.json"));
         assert_eq!(reloaded.hash(&file).unwrap(), first);
-        assert!(!*reloaded.changed.lock().unwrap(), "the memo answered");
+        assert!(!reloaded.memo().changed, "the memo answered");
 
         // Same size, new content: the times move, so the memo is not trusted.
         std::fs::write(&file, "v 1 0 0\n").unwrap();

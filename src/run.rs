@@ -151,6 +151,27 @@ pub struct StageReport {
     pub summary: Vec<String>,
 }
 
+impl StageReport {
+    /// The line of a stage that has `manifest`'s outputs (and its seconds).
+    fn of(
+        stage: &PlannedStage,
+        key: &str,
+        state: &str,
+        manifest: &Manifest,
+        reasons: Vec<String>,
+    ) -> Self {
+        StageReport {
+            name: stage.name.clone(),
+            kind: stage.kind.clone(),
+            key: Some(key.to_string()),
+            state: state.into(),
+            reasons,
+            seconds: manifest.seconds,
+            summary: manifest.summary.clone(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub pipeline: String,
@@ -310,16 +331,6 @@ fn execute(
         Err(e) => return Outcome::Failed(e),
     };
     let key = parts.key();
-    let report =
-        |state: &str, manifest: &Manifest, reasons: Vec<String>, seconds: f64| StageReport {
-            name: stage.name.clone(),
-            kind: stage.kind.clone(),
-            key: Some(key.clone()),
-            state: state.into(),
-            reasons,
-            seconds,
-            summary: manifest.summary.clone(),
-        };
     let cached = |m: Manifest| cached_outcome(stage, &key, m, reporter);
     let forced = plan.force.contains(&stage.name);
     if let Some(m) = (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
@@ -433,7 +444,7 @@ fn execute(
     // The outputs are stored: the checkpoints that led to them are no longer needed.
     let _ = std::fs::remove_dir_all(&checkpoints);
     reporter.line(&format!("[{}] done in {seconds:.2} s", stage.name));
-    let r = report("executed", &manifest, why, seconds);
+    let r = StageReport::of(stage, &key, "executed", &manifest, why);
     Outcome::Done(Box::new(manifest), r)
 }
 
@@ -451,15 +462,7 @@ fn cached_outcome(stage: &PlannedStage, key: &str, m: Manifest, reporter: &Repor
             stage.name
         ));
     }
-    let report = StageReport {
-        name: stage.name.clone(),
-        kind: stage.kind.clone(),
-        key: Some(key.to_string()),
-        state: "cached".into(),
-        reasons: Vec::new(),
-        seconds: m.seconds,
-        summary: m.summary.clone(),
-    };
+    let report = StageReport::of(stage, key, "cached", &m, Vec::new());
     Outcome::Done(Box::new(m), report)
 }
 

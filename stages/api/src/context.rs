@@ -115,6 +115,19 @@ impl<'a> Context<'a> {
         self.sink.warn(message);
     }
 
+    /// One warning naming every object of `objects`, "N objects WHAT: a, b, c"; none when
+    /// the list is empty.
+    pub fn warn_objects<S: AsRef<str>>(&self, objects: &[S], what: &str) {
+        if !objects.is_empty() {
+            let names: Vec<&str> = objects.iter().map(AsRef::as_ref).collect();
+            self.warn(&format!(
+                "{} objects {what}: {}",
+                names.len(),
+                names.join(", ")
+            ));
+        }
+    }
+
     /// Long loops call this between items so Ctrl-C stops a stage promptly.
     pub fn check_cancelled(&self) -> Result<(), StageError> {
         if self.cancel.load(Ordering::Relaxed) {

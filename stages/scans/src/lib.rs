@@ -202,21 +202,19 @@ fn warn_of_wrong_scale(objects: &[(String, String, Mesh)], p: &ScansParams, ctx:
             small.push(format!("{id} ({s:.4} m)"));
         }
     }
-    if !large.is_empty() {
-        ctx.warn(&format!(
-            "{} objects are larger than the camera's frame ({frame:.2} m at {} m): are they in metres? Use `scale` on `objects`, or move the camera (`distance_m`, `fov_deg`): {}",
-            large.len(),
-            p.distance_m,
-            large.join(", ")
-        ));
-    }
-    if !small.is_empty() {
-        ctx.warn(&format!(
-            "{} objects span fewer than 4 pixels ({pixel:.4} m each): are they in metres (a part in millimetres needs `scale = 0.001`)? {}",
-            small.len(),
-            small.join(", ")
-        ));
-    }
+    ctx.warn_objects(
+        &large,
+        &format!(
+            "are larger than the camera's frame ({frame:.2} m at {} m): are they in metres? Use `scale` on `objects`, or move the camera (`distance_m`, `fov_deg`)",
+            p.distance_m
+        ),
+    );
+    ctx.warn_objects(
+        &small,
+        &format!(
+            "span fewer than 4 pixels ({pixel:.4} m each): are they in metres (a part in millimetres needs `scale = 0.001`)?"
+        ),
+    );
 }
 
 fn scan(

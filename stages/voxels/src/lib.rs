@@ -151,13 +151,10 @@ impl Stage for Voxels {
             .filter(|(_, r)| r.2)
             .map(|(o, _)| o.0.as_str())
             .collect();
-        if !clipped.is_empty() {
-            ctx.warn(&format!(
-                "{} objects extend beyond the grid box and are cut off (raise extent_m or use box = \"fit\"): {}",
-                clipped.len(),
-                clipped.join(", ")
-            ));
-        }
+        ctx.warn_objects(
+            &clipped,
+            "extend beyond the grid box and are cut off (raise extent_m or use box = \"fit\")",
+        );
         let open: Vec<String> = objects
             .iter()
             .filter_map(|(id, _, mesh)| {
@@ -165,26 +162,22 @@ impl Stage for Voxels {
                 (edges > 0).then(|| format!("{id} ({edges} open edges)"))
             })
             .collect();
-        if !open.is_empty() {
-            ctx.warn(&format!(
-                "{} objects have open surfaces, so their inside is estimated (generalized winding number) where a column passes a hole: {}",
-                open.len(),
-                open.join(", ")
-            ));
-        }
+        ctx.warn_objects(
+            &open,
+            "have open surfaces, so their inside is estimated (generalized winding number) where a column passes a hole",
+        );
         let empty: Vec<String> = objects
             .iter()
             .zip(&results)
             .filter(|(_, r)| r.1.count() < MIN_TRUTH_VOXELS)
             .map(|(o, r)| format!("{} ({} voxels)", o.0, r.1.count()))
             .collect();
-        if !empty.is_empty() {
-            ctx.warn(&format!(
-                "{} objects have almost no solid at this resolution (fewer than {MIN_TRUTH_VOXELS} voxels), so no score on them means anything and `metrics` leaves them out; raise `size`, use box = \"fit\", or check the mesh's units: {}",
-                empty.len(),
-                empty.join(", ")
-            ));
-        }
+        ctx.warn_objects(
+            &empty,
+            &format!(
+                "have almost no solid at this resolution (fewer than {MIN_TRUTH_VOXELS} voxels), so no score on them means anything and `metrics` leaves them out; raise `size`, use box = \"fit\", or check the mesh's units"
+            ),
+        );
         let volumes: Vec<f64> = results
             .iter()
             .map(|(s, g, _)| g.count() as f64 * s.voxel_cm3())
