@@ -327,6 +327,26 @@ impl Cache {
             .join(format!("{hash}.arrow"))
     }
 
+    /// Where `volgrasp report` writes the report of a pipeline variant by default. Reports
+    /// are derived files: `gc` leaves them alone, and deleting one loses nothing.
+    pub fn report_dir(&self, pipeline: &str, variant: &str) -> PathBuf {
+        let safe = |s: &str| -> String {
+            s.chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .collect()
+        };
+        self.root
+            .join("reports")
+            .join(safe(pipeline))
+            .join(safe(variant))
+    }
+
     /// The folder where the stage computing `key` keeps checkpoints across interrupted runs.
     pub fn checkpoint_dir(&self, key: &str) -> PathBuf {
         self.root.join("checkpoints").join(key)

@@ -85,6 +85,16 @@ enum Command {
         #[arg(long, value_enum, default_value = "text")]
         format: crate::compare::Format,
     },
+    /// Write an HTML report of a variant's results (charts, pictures, tables) from the
+    /// cache; nothing runs. `run` writes it too.
+    Report {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Folder to write it in (default: reports/PIPELINE/VARIANT in the cache).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run the base pipeline and every variant, computing shared stages once.
     Sweep {
         pipeline: PathBuf,
@@ -237,7 +247,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             jobs,
             json,
         } => {
-            let (_, mut plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (file, full) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let mut plan = full.clone();
             if !stages.is_empty() {
                 plan = plan.only(&stages)?;
             }
@@ -251,7 +262,32 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 return Ok(ExitCode::SUCCESS);
             }
             let cache = open_cache(&cli.cache)?;
-            run_one(&plan, &cache, jobs_or_default(jobs), json)
+            let (code, report) = run_one(&plan, &cache, jobs_or_default(jobs), json)?;
+            if let Some(report) = report.filter(|_| !json) {
+                refresh_report(&file, &full, &report, &cache, registry);
+            }
+            Ok(code)
+        }
+        Command::Report {
+            pipeline,
+            variant,
+            out,
+        } => {
+            let (file, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let cache = open_read_only_cache(&cli.cache)?;
+            let dir = out.unwrap_or_else(|| cache.report_dir(&plan.pipeline, plan.variant_label()));
+            let written = write_report(&file, &plan, &cache, registry, &dir)?;
+            outln!(
+                "report: {} ({} charts, {} pictures; reading {})",
+                written.index.display(),
+                written.charts,
+                written.pictures,
+                cache.root().display()
+            );
+            for (stage, why) in &written.failed {
+                errln!("warning: stage `{stage}` {why}");
+            }
+            Ok(ExitCode::SUCCESS)
         }
         Command::Compare {
             pipeline,
@@ -577,7 +613,58 @@ fn plans_of(
         .collect()
 }
 
-fn run_one(plan: &Plan, cache: &Cache, jobs: usize, json: bool) -> Result<ExitCode, String> {
+/// The report of `plan`, with every variant of `file` compared when it has any.
+fn write_report(
+    file: &PipelineFile,
+    plan: &Plan,
+    cache: &Cache,
+    registry: &Registry,
+    dir: &Path,
+) -> Result<crate::report::Written, String> {
+    let mut variants = vec![file.plan(registry, None).map_err(|e| e.to_string())?];
+    for name in file.variant_names() {
+        variants.push(file.plan(registry, Some(name)).map_err(|e| e.to_string())?);
+    }
+    let contents = crate::report::gather(plan, &variants, cache);
+    crate::report::write(&contents, dir)
+}
+
+/// After a run: writes the report again when a stage executed (or there is none yet), and
+/// says where it is. A failure to write it is a warning: the run's results are cached.
+fn refresh_report(
+    file: &PipelineFile,
+    plan: &Plan,
+    ran: &Report,
+    cache: &Cache,
+    registry: &Registry,
+) {
+    let dir = cache.report_dir(&plan.pipeline, plan.variant_label());
+    let stamp = dir.join("keys");
+    let keys: String = ran
+        .stages
+        .iter()
+        .map(|s| format!("{} {}\n", s.name, s.key.as_deref().unwrap_or("-")))
+        .collect();
+    if std::fs::read_to_string(&stamp).is_ok_and(|k| k == keys) {
+        outln!("report: {} (unchanged)", dir.join("index.html").display());
+        return;
+    }
+    match write_report(file, plan, cache, registry, &dir) {
+        Ok(written) => {
+            let _ = std::fs::write(&stamp, keys);
+            outln!("report: {}", written.index.display());
+        }
+        Err(e) => errln!("warning: the report was not written: {e}"),
+    }
+}
+
+/// Runs `plan`; the report of a successful run comes back with its exit code.
+fn run_one(
+    plan: &Plan,
+    cache: &Cache,
+    jobs: usize,
+    json: bool,
+) -> Result<(ExitCode, Option<Report>), String> {
     let reporter = Reporter::new();
     let started = std::time::Instant::now();
     match run::run(plan, cache, jobs, &reporter, cancel_flag()) {
@@ -595,14 +682,14 @@ fn run_one(plan: &Plan, cache: &Cache, jobs: usize, json: bool) -> Result<ExitCo
                     cache.root().display()
                 );
             }
-            Ok(ExitCode::SUCCESS)
+            Ok((ExitCode::SUCCESS, Some(report)))
         }
         Err(e) => {
             let interrupted = matches!(e, RunError::Cancelled { .. });
             let message = run_error(e);
             if interrupted {
                 errln!("{message}");
-                return Ok(ExitCode::from(130));
+                return Ok((ExitCode::from(130), None));
             }
             Err(message)
         }

@@ -12,6 +12,7 @@ mod output;
 pub mod pipeline;
 pub mod progress;
 pub mod registry;
+pub mod report;
 pub mod run;
 
 pub use registry::Registry;

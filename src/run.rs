@@ -696,7 +696,7 @@ pub fn status(plan: &Plan, cache: &Cache) -> Report {
 }
 
 /// The status report, and the manifest of every fresh stage.
-fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
+pub fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
     let previous = cache.read_run(&plan.pipeline, &record_file(plan), plan.variant_label());
     let mut manifests: Vec<Option<Manifest>> = vec![None; plan.stages.len()];
     let mut stages = Vec::new();

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{
     Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
-    list_column, list_values,
+    list_column, list_values, report,
 };
 use volgrasp_geometry::align::align;
 use volgrasp_geometry::camera::pose_matrix;
@@ -593,6 +593,36 @@ impl Stage for Retrieve {
         }
         volgrasp_api::limits::at_most("points", p.points, 1_000_000, "points")?;
         Ok(())
+    }
+
+    fn report(
+        &self,
+        _: &RetrieveParams,
+        results: &report::Results,
+    ) -> Result<report::Exhibits, StageError> {
+        let accuracy = results.output("accuracy")?;
+        let classes = column::<StringArray>(&accuracy, "class")?;
+        let bars = |name: &str, values: &[f64]| {
+            let points = (0..accuracy.num_rows())
+                .map(|r| report::Point::bar(classes.value(r), 100.0 * values[r]))
+                .collect();
+            report::Series::new(name, points)
+        };
+        let [top1, top5, chance1] =
+            ["top1", "top5", "chance_top1"].map(|c| report::numbers(&accuracy, c));
+        let mut chance = bars("chance, top-1", &chance1?);
+        chance.reference = true;
+        Ok(report::Exhibits {
+            charts: vec![report::Chart {
+                title: "Retrieval: the nearest knowledge-base object's class is the query's".into(),
+                x_label: "class".into(),
+                y_label: "queries %".into(),
+                style: report::ChartStyle::Bars,
+                series: vec![bars("top-1", &top1?), bars("top-5", &top5?), chance],
+                y_range: Some((0.0, 100.0)),
+            }],
+            pictures: Vec::new(),
+        })
     }
 
     fn run(

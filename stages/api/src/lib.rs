@@ -7,6 +7,7 @@
 
 mod context;
 pub mod files;
+pub mod report;
 mod table;
 
 pub use arrow_array;
@@ -141,6 +142,15 @@ pub trait Stage: Send + Sync + 'static {
         inputs: &Inputs,
         ctx: &Context,
     ) -> Result<Outputs, StageError>;
+
+    /// What `volgrasp report` shows of this stage's cached results (default: nothing).
+    fn report(
+        &self,
+        _params: &Self::Params,
+        _results: &report::Results,
+    ) -> Result<report::Exhibits, StageError> {
+        Ok(report::Exhibits::default())
+    }
 }
 
 /// The object-safe face of a [`Stage`], which the engine's registry holds.
@@ -168,6 +178,11 @@ pub trait DynStage: Send + Sync {
         inputs: &Inputs,
         ctx: &Context,
     ) -> Result<Outputs, StageError>;
+    fn report(
+        &self,
+        params: &serde_json::Value,
+        results: &report::Results,
+    ) -> Result<report::Exhibits, StageError>;
 }
 
 impl<S: Stage> DynStage for S {
@@ -216,6 +231,14 @@ impl<S: Stage> DynStage for S {
     ) -> Result<Outputs, StageError> {
         let params = typed::<S::Params>(params.clone()).map_err(|e| StageError::msg(e.message))?;
         Stage::run(self, &params, inputs, ctx)
+    }
+    fn report(
+        &self,
+        params: &serde_json::Value,
+        results: &report::Results,
+    ) -> Result<report::Exhibits, StageError> {
+        let params = typed::<S::Params>(params.clone()).map_err(|e| StageError::msg(e.message))?;
+        Stage::report(self, &params, results)
     }
 }
 

@@ -12,6 +12,7 @@ pub mod io;
 pub mod mesh;
 pub mod nearest;
 pub mod raster;
+pub mod render;
 pub mod shapes;
 pub mod voxelize;
 

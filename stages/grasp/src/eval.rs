@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{
     Context, Headline, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column,
-    limits, list_column, list_values,
+    limits, list_column, list_values, report,
 };
 
 use crate::refine::Policies;
@@ -250,6 +250,38 @@ impl Stage for GraspEval {
             ));
         }
         p.trial.check().map_err(|e| ParamError::new("trial", e))
+    }
+
+    fn report(
+        &self,
+        _: &EvalParams,
+        results: &report::Results,
+    ) -> Result<report::Exhibits, StageError> {
+        let success = results.output("success")?;
+        let tasks = column::<StringArray>(&success, "task")?;
+        let methods = column::<StringArray>(&success, "method")?;
+        let [rate, low, high] = ["rate", "ci_low", "ci_high"].map(|c| report::numbers(&success, c));
+        let (rate, low, high) = (rate?, low?, high?);
+        let mut series: Vec<report::Series> = Vec::new();
+        for r in 0..success.num_rows() {
+            let point = report::Point::bar(tasks.value(r), 100.0 * rate[r])
+                .within(100.0 * low[r], 100.0 * high[r]);
+            match series.iter_mut().find(|s| s.name == methods.value(r)) {
+                Some(s) => s.points.push(point),
+                None => series.push(report::Series::new(methods.value(r), vec![point])),
+            }
+        }
+        Ok(report::Exhibits {
+            charts: vec![report::Chart {
+                title: "Grasp success per task and method (95 % Wilson intervals)".into(),
+                x_label: "task".into(),
+                y_label: "success %".into(),
+                style: report::ChartStyle::Bars,
+                series,
+                y_range: Some((0.0, 100.0)),
+            }],
+            pictures: Vec::new(),
+        })
     }
 
     fn run(&self, p: &EvalParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {

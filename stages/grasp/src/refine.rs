@@ -25,7 +25,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use volgrasp_api::{
     Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, column, limits,
-    list_column, list_values,
+    list_column, list_values, report,
 };
 use volgrasp_ppo::{ActorCritic, Environment, Ppo, PpoParams, Step};
 
@@ -236,6 +236,25 @@ impl Stage for GraspTrain {
         }
         p.ppo.check().map_err(|e| ParamError::new("ppo", e))?;
         p.trial.check().map_err(|e| ParamError::new("trial", e))
+    }
+
+    fn report(
+        &self,
+        _: &RefineParams,
+        results: &report::Results,
+    ) -> Result<report::Exhibits, StageError> {
+        let log = results.output("log")?;
+        Ok(report::Exhibits {
+            charts: vec![report::Chart {
+                title: "PPO: mean success of each update's episodes, per task".into(),
+                x_label: "update".into(),
+                y_label: "success %".into(),
+                style: report::ChartStyle::Lines,
+                series: report::lines_by(&log, "update", "success", "task", 100.0)?,
+                y_range: Some((0.0, 100.0)),
+            }],
+            pictures: Vec::new(),
+        })
     }
 
     fn run(&self, p: &RefineParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {

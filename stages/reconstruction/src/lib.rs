@@ -8,6 +8,7 @@
 //! finds the best threshold.
 
 pub mod baselines;
+mod figures;
 pub mod metrics;
 
 use std::collections::BTreeMap;

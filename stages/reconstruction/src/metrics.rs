@@ -144,6 +144,14 @@ impl Stage for Metrics {
         Ok(())
     }
 
+    fn report(
+        &self,
+        p: &MetricsParams,
+        results: &volgrasp_api::report::Results,
+    ) -> Result<volgrasp_api::report::Exhibits, StageError> {
+        crate::figures::exhibits(p, results)
+    }
+
     fn run(
         &self,
         p: &MetricsParams,

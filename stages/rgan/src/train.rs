@@ -13,7 +13,9 @@ use burn::tensor::activation::sigmoid;
 use rand::seq::SliceRandom;
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
-use volgrasp_api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder};
+use volgrasp_api::{
+    Context, Inputs, Outputs, ParamError, Slot, Stage, StageError, TableBuilder, report,
+};
 use volgrasp_reconstruction::metrics::{scorable, scores};
 use volgrasp_reconstruction::{ViewProtocol, check_splits, selected, threshold_grid};
 
@@ -210,6 +212,51 @@ impl Stage for RganTrain {
         }
         check_splits("train_on", &p.train_on)?;
         check_splits("validate_on", &p.validate_on)
+    }
+
+    fn report(
+        &self,
+        p: &TrainParams,
+        results: &report::Results,
+    ) -> Result<report::Exhibits, StageError> {
+        let log = results.output("log")?;
+        let epochs = |title: &str, y_label: &str, series| report::Chart {
+            title: title.into(),
+            x_label: "epoch".into(),
+            y_label: y_label.into(),
+            style: report::ChartStyle::Lines,
+            series,
+            y_range: None,
+        };
+        let mut losses = vec![("reconstruction_loss", "reconstruction (weighted BCE)")];
+        if p.adversarial_weight > 0.0 {
+            losses.extend([
+                ("adversarial_loss", "adversarial"),
+                ("discriminator_loss", "discriminator"),
+            ]);
+        }
+        let validation = report::columns_against(
+            &log,
+            "epoch",
+            &[("validation_iou", "validation objects")],
+            100.0,
+        )?;
+        let mut charts = vec![epochs(
+            "Training losses by epoch",
+            "loss",
+            report::columns_against(&log, "epoch", &losses, 1.0)?,
+        )];
+        if validation[0].points.iter().any(|p| p.y.is_finite()) {
+            charts.push(epochs(
+                "Validation IoU by epoch (the best epoch's generator is kept)",
+                "IoU %",
+                validation,
+            ));
+        }
+        Ok(report::Exhibits {
+            charts,
+            pictures: Vec::new(),
+        })
     }
 
     fn run(&self, p: &TrainParams, inputs: &Inputs, ctx: &Context) -> Result<Outputs, StageError> {
