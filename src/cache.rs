@@ -171,6 +171,9 @@ pub struct RunRecord {
     pub file: String,
     /// (stage name, key), in dependency order.
     pub stages: Vec<(String, String)>,
+    /// The `-s stage.param=value` arguments of the run, if any.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub settings: Vec<String>,
     /// (stage name, key) of the stages a failed or cancelled run stopped in the middle of:
     /// their checkpoints are kept for the run that resumes them.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -514,6 +517,15 @@ impl Cache {
     /// The last run of `variant` of the pipeline `pipeline` in `file` (its canonical path).
     pub fn read_run(&self, pipeline: &str, file: &str, variant: &str) -> Option<RunRecord> {
         parse_run(&fs::read(self.run_path(pipeline, file, variant)).ok()?).ok()
+    }
+
+    /// The recorded runs of the pipeline `pipeline` in `file`, one per variant.
+    pub fn runs_of(&self, pipeline: &str, file: &str) -> Vec<RunRecord> {
+        let dir = self.run_path(pipeline, file, "x");
+        files_under(dir.parent().expect("run records are in a folder"))
+            .iter()
+            .filter_map(|path| parse_run(&fs::read(path).ok()?).ok())
+            .collect()
     }
 
     /// Every run record; one that does not parse is an error, since `gc` would otherwise

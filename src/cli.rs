@@ -11,7 +11,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::cache::Cache;
 use crate::output::{errln, out, outln};
-use crate::pipeline::{PipelineFile, Plan};
+use crate::pipeline::{PipelineFile, Plan, Settings};
 use crate::progress::Reporter;
 use crate::registry::Registry;
 use crate::run::{self, Report, RunError};
@@ -26,6 +26,15 @@ struct Cli {
     /// Cache folder (default ./cache).
     #[arg(long, global = true, env = "VOLGRASP_CACHE", default_value = "cache")]
     cache: PathBuf,
+    /// Set a param for this command only (repeatable), after the variant's: the run is
+    /// recorded as a variant of its own, `VARIANT+HASH`, and `compare` shows it.
+    #[arg(
+        short = 's',
+        long = "set",
+        global = true,
+        value_name = "STAGE.PARAM=VALUE"
+    )]
+    set: Vec<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -196,9 +205,12 @@ fn load_plan(
     path: &Path,
     registry: &Registry,
     variant: Option<&str>,
+    settings: &Settings,
 ) -> Result<(PipelineFile, Plan), String> {
     let file = PipelineFile::load(path).map_err(|e| e.to_string())?;
-    let plan = file.plan(registry, variant).map_err(|e| e.to_string())?;
+    let plan = file
+        .plan_with(registry, variant, settings)
+        .map_err(|e| e.to_string())?;
     Ok((file, plan))
 }
 
@@ -237,6 +249,7 @@ fn jobs_or_default(jobs: Option<usize>) -> usize {
 }
 
 fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
+    let settings = Settings::parse(&cli.set).map_err(|e| e.to_string())?;
     match cli.command {
         Command::Run {
             pipeline,
@@ -247,7 +260,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             jobs,
             json,
         } => {
-            let (file, full) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (file, full) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let mut plan = full.clone();
             if !stages.is_empty() {
                 plan = plan.only(&stages)?;
@@ -273,7 +286,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             variant,
             out,
         } => {
-            let (file, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (file, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache)?;
             let dir = out.unwrap_or_else(|| cache.report_dir(&plan.pipeline, plan.variant_label()));
             let written = write_report(&file, &plan, &cache, registry, &dir)?;
@@ -298,14 +311,11 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 load_checked(&pipeline, registry)?,
                 open_existing_cache(&cli.cache)?,
             );
-            let names: Vec<String> = if variant.is_empty() {
-                std::iter::once("base".to_string())
-                    .chain(file.variant_names().into_iter().map(str::to_string))
-                    .collect()
+            let plans = if variant.is_empty() {
+                every_plan(&file, registry, &cache)?
             } else {
-                variant
+                plans_of(&file, registry, &variant, &settings)?
             };
-            let plans = plans_of(&file, registry, &names)?;
             out!("{}", crate::compare::compare(&plans, &cache).render(format));
             Ok(ExitCode::SUCCESS)
         }
@@ -319,7 +329,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 load_checked(&pipeline, registry)?,
                 open_existing_cache(&cli.cache)?,
             );
-            let plans = plans_of(&file, registry, &[a, b])?;
+            let plans = plans_of(&file, registry, &[a, b], &settings)?;
             let differences = crate::compare::compare(&plans, &cache).differences();
             if differences.rows.is_empty() && format == crate::compare::Format::Text {
                 outln!("no params or headline numbers differ");
@@ -343,7 +353,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let mut reports = Vec::new();
             for v in &variants {
                 let plan = file
-                    .plan(registry, v.as_deref())
+                    .plan_with(registry, v.as_deref(), &settings)
                     .map_err(|e| e.to_string())?;
                 reporter.line(&format!("== {} / {}", plan.pipeline, plan.variant_label()));
                 match run::run(
@@ -387,7 +397,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             variant,
             json,
         } => {
-            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache)?;
             print_status(&run::status(&plan, &cache), json, &cli.cache, false);
             Ok(ExitCode::SUCCESS)
@@ -409,7 +419,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             variant,
             format,
         } => {
-            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             out!("{}", dag(&plan, format));
             Ok(ExitCode::SUCCESS)
         }
@@ -421,7 +431,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             format,
             rows,
         } => {
-            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache)?;
             let StageOutput {
                 table,
@@ -462,7 +472,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             output,
             out,
         } => {
-            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref())?;
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache)?;
             let is_grasp_eval = plan
                 .index_of(&stage)
@@ -601,16 +611,45 @@ fn load_checked(path: &Path, registry: &Registry) -> Result<PipelineFile, String
     Ok(file)
 }
 
-/// The plans of the named variants (`base` is the base pipeline).
+/// The plans of the named variants (`base` is the base pipeline), with `settings`.
 fn plans_of(
     file: &PipelineFile,
     registry: &Registry,
     names: &[String],
+    settings: &Settings,
 ) -> Result<Vec<Plan>, String> {
     names
         .iter()
-        .map(|v| file.plan(registry, Some(v)).map_err(|e| e.to_string()))
+        .map(|v| {
+            file.plan_with(registry, Some(v), settings)
+                .map_err(|e| e.to_string())
+        })
         .collect()
+}
+
+/// The base, every variant, and every recorded run of this file with `-s` settings of
+/// its own (as `VARIANT+HASH`), for `compare` and the report.
+fn every_plan(
+    file: &PipelineFile,
+    registry: &Registry,
+    cache: &Cache,
+) -> Result<Vec<Plan>, String> {
+    let mut plans = vec![file.plan(registry, None).map_err(|e| e.to_string())?];
+    for name in file.variant_names() {
+        plans.push(file.plan(registry, Some(name)).map_err(|e| e.to_string())?);
+    }
+    let recorded = cache.runs_of(&plans[0].pipeline, &run::record_file(&plans[0]));
+    for record in recorded.iter().filter(|r| !r.settings.is_empty()) {
+        let variant = record.variant.split('+').next();
+        // A record whose settings no longer apply (the file changed) is left out.
+        let Ok(settings) = Settings::parse(&record.settings) else {
+            continue;
+        };
+        if let Ok(plan) = file.plan_with(registry, variant, &settings) {
+            plans.push(plan);
+        }
+    }
+    Ok(plans)
 }
 
 /// The report of `plan`, with every variant of `file` compared when it has any.
@@ -621,10 +660,7 @@ fn write_report(
     registry: &Registry,
     dir: &Path,
 ) -> Result<crate::report::Written, String> {
-    let mut variants = vec![file.plan(registry, None).map_err(|e| e.to_string())?];
-    for name in file.variant_names() {
-        variants.push(file.plan(registry, Some(name)).map_err(|e| e.to_string())?);
-    }
+    let variants = every_plan(file, registry, cache)?;
     let contents = crate::report::gather(plan, &variants, cache);
     crate::report::write(&contents, dir)
 }

@@ -36,10 +36,7 @@ pub struct Comparison {
 
 /// The params that differ between `plans` and every headline number of each.
 pub fn compare(plans: &[Plan], cache: &Cache) -> Comparison {
-    let variants = plans
-        .iter()
-        .map(|p| p.variant_label().to_string())
-        .collect();
+    let variants = plans.iter().map(Plan::display_name).collect();
     let mut rows = param_rows(plans);
     let mut metrics: Vec<(String, BTreeMap<usize, String>)> = Vec::new();
     for (column, plan) in plans.iter().enumerate() {

@@ -82,6 +82,15 @@ pub struct Override {
     pub value: toml::Value,
     pub key_span: Span,
     pub value_span: Span,
+    /// Where it was written, which its spans point into.
+    pub written: Written,
+}
+
+/// Where an override was written: the pipeline file, or `-s` on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Written {
+    File,
+    CommandLine,
 }
 
 #[derive(Debug, Clone)]
@@ -89,6 +98,82 @@ pub struct VariantDecl {
     pub name: String,
     pub name_span: Span,
     pub overrides: Vec<Override>,
+    /// Expanded from `[grid]`: a point of the grid may equal the base, and that is fine.
+    pub from_grid: bool,
+}
+
+/// Params set on the command line (`-s stage.param=value`), applied after the variant's.
+/// They are validated like the file's, with errors that point into the argument.
+#[derive(Debug, Clone, Default)]
+pub struct Settings {
+    /// The arguments, one per line; the overrides' spans point into it.
+    text: String,
+    overrides: Vec<Override>,
+}
+
+/// What errors about `-s` arguments name as their file.
+const COMMAND_LINE: &str = "command line (-s)";
+
+impl Settings {
+    /// Parses `stage.param=value` arguments; a value that is not TOML (a bare word) is a
+    /// string, so `-s train.aggregation=mean` needs no quotes.
+    pub fn parse(args: &[String]) -> Result<Settings, Errors> {
+        let mut settings = Settings::default();
+        let mut errors = Vec::new();
+        for arg in args {
+            let start = settings.text.len();
+            settings.text += arg;
+            settings.text += "\n";
+            let at = |span: Span, message: String| {
+                Diagnostic::at(Path::new(COMMAND_LINE), &settings.text, span, message)
+            };
+            let Some((key, value)) = arg.split_once('=') else {
+                errors.push(
+                    at(start..start + arg.len(), format!("`-s {arg}` has no value"))
+                        .help("write -s STAGE.PARAM=VALUE, e.g. -s train.epochs=30"),
+                );
+                continue;
+            };
+            let Some((stage, param)) = key.trim().split_once('.') else {
+                errors.push(
+                    at(
+                        start..start + key.len(),
+                        format!("`{key}` must be \"stage.param\""),
+                    )
+                    .help(format!(
+                        "write -s STAGE.{key}={value}, naming the stage whose param it sets"
+                    )),
+                );
+                continue;
+            };
+            let parsed = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.to_string()));
+            settings.overrides.push(Override {
+                stage: stage.to_string(),
+                param: param.to_string(),
+                value: parsed,
+                key_span: start..start + key.len(),
+                value_span: start + key.len() + 1..start + arg.len(),
+                written: Written::CommandLine,
+            });
+        }
+        if errors.is_empty() {
+            Ok(settings)
+        } else {
+            Err(Errors(errors))
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.overrides.is_empty()
+    }
+
+    /// The arguments as given, for run records and `compare`.
+    pub fn args(&self) -> Vec<String> {
+        self.text.lines().map(str::to_string).collect()
+    }
 }
 
 /// A parsed pipeline file, before validation against a registry.
@@ -155,11 +240,23 @@ pub struct Plan {
     /// Stages to compute again although cached (`run --force`); what they feed reruns
     /// only if their outputs come out different.
     pub force: Vec<String>,
+    /// `-s stage.param=value` arguments applied after the variant.
+    pub settings: Vec<String>,
 }
 
 impl Plan {
     pub fn variant_label(&self) -> &str {
         self.variant.as_deref().unwrap_or("base")
+    }
+
+    /// The label as a person reads it: with `-s` settings spelled out.
+    pub fn display_name(&self) -> String {
+        match self.variant_label().split_once('+') {
+            Some((variant, _)) if !self.settings.is_empty() => {
+                format!("{variant} -s {}", self.settings.join(" -s "))
+            }
+            _ => self.variant_label().to_string(),
+        }
     }
 
     pub fn index_of(&self, stage: &str) -> Option<usize> {
@@ -309,11 +406,9 @@ impl PipelineFile {
 
         for (key, _) in doc.iter() {
             let k = key.get_ref().as_ref();
-            if !["pipeline", "stage", "variant"].contains(&k) {
-                errors.push(
-                    diag(key.span(), format!("unknown section `{k}`"))
-                        .suggest(k, ["pipeline", "stage", "variant"]),
-                );
+            if !SECTIONS.contains(&k) {
+                errors
+                    .push(diag(key.span(), format!("unknown section `{k}`")).suggest(k, SECTIONS));
             }
         }
 
@@ -325,7 +420,7 @@ impl PipelineFile {
             .chars()
             .map(|c| if valid_name(&c.to_string()) { c } else { '_' })
             .collect();
-        for section in ["pipeline", "stage", "variant"] {
+        for section in SECTIONS {
             if let Some(v) = values.get(section).filter(|v| !v.is_table()) {
                 let span = doc
                     .iter()
@@ -473,37 +568,20 @@ impl PipelineFile {
                 } else if variant_name == "base" {
                     errors.push(diag(name_span.clone(), "`base` names the pipeline without a variant; give this variant another name".into()));
                 }
-                let mut overrides = Vec::new();
-                for (key, value) in entries {
-                    let (key_span, value_span) = spans_of(vt, key).unwrap_or_default();
-                    match (key.split_once('.'), value) {
-                        (Some((stage, param)), _) => overrides.push(Override {
-                            stage: stage.into(),
-                            param: param.into(),
-                            value: value.clone(),
-                            key_span,
-                            value_span,
-                        }),
-                        // Unquoted dotted keys (scans.views = 1) arrive as a nested table.
-                        (None, toml::Value::Table(params)) => {
-                            let inner = subtable(vt, key);
-                            for (param, value) in params {
-                                let (k, v) = inner.and_then(|t| spans_of(t, param)).unwrap_or((key_span.clone(), value_span.clone()));
-                                overrides.push(Override { stage: key.clone(), param: param.clone(), value: value.clone(), key_span: k, value_span: v });
-                            }
-                        }
-                        (None, _) => errors.push(
-                            diag(key_span, format!("variant key `{key}` must be \"stage.param\""))
-                                .help(format!("write \"STAGE.{key}\" = ..., naming the stage whose param it overrides")),
-                        ),
-                    }
-                }
+                let overrides = overrides_in(vt, entries, &mut errors, &diag);
                 variants.push(VariantDecl {
                     name: variant_name.clone(),
                     name_span,
                     overrides,
+                    from_grid: false,
                 });
             }
+        }
+
+        if let (Some(table), Some(value)) = (subtable(doc, "grid"), values.get("grid")) {
+            let entries = value.as_table().expect("sections are checked to be tables");
+            let axes = overrides_in(table, entries, &mut errors, &diag);
+            variants.extend(grid_variants(&axes, &mut errors, &diag));
         }
 
         if errors.is_empty() {
@@ -538,7 +616,10 @@ impl PipelineFile {
         if let Ok(base) = &base {
             for v in &self.variants {
                 match self.plan(registry, Some(&v.name)) {
-                    Ok(plan) => errors.extend(self.overrides_nothing(v, base, &plan)),
+                    Ok(plan) if !v.from_grid => {
+                        errors.extend(self.overrides_nothing(v, base, &plan))
+                    }
+                    Ok(_) => {}
                     Err(e) => errors.extend(e.0),
                 }
             }
@@ -576,9 +657,20 @@ impl PipelineFile {
     /// Resolves the base pipeline or one variant into a runnable plan.
     /// `--variant base` is the base pipeline, as its run records are named.
     pub fn plan(&self, registry: &Registry, variant: Option<&str>) -> Result<Plan, Errors> {
+        self.plan_with(registry, variant, &Settings::default())
+    }
+
+    /// [`PipelineFile::plan`] with `settings` from the command line applied last. Such a
+    /// plan is labelled `VARIANT+HASH` (its run record is its own) and lists the settings.
+    pub fn plan_with(
+        &self,
+        registry: &Registry,
+        variant: Option<&str>,
+        settings: &Settings,
+    ) -> Result<Plan, Errors> {
         let variant = variant.filter(|v| *v != "base");
         let mut errors = Vec::new();
-        let overrides: Vec<&Override> = match variant {
+        let mut overrides: Vec<&Override> = match variant {
             None => Vec::new(),
             Some(name) => match self.variants.iter().find(|v| v.name == name) {
                 Some(v) => v.overrides.iter().collect(),
@@ -599,12 +691,21 @@ impl PipelineFile {
                 }
             },
         };
+        overrides.extend(&settings.overrides);
+        // An override's errors point into what it was written in.
+        let at = |o: &Override, span: Span, message: String| match o.written {
+            Written::File => self.diag(span, message),
+            Written::CommandLine => {
+                Diagnostic::at(Path::new(COMMAND_LINE), &settings.text, span, message)
+            }
+        };
         let stage_names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
 
         for o in &overrides {
             if !stage_names.contains(&o.stage.as_str()) {
                 errors.push(
-                    self.diag(
+                    at(
+                        o,
                         o.key_span.clone(),
                         format!(
                             "variant overrides `{}.{}`, but there is no stage `{}`",
@@ -637,11 +738,12 @@ impl PipelineFile {
                 .unwrap_or_default();
             // Params as written, then the variant's overrides, remembering where each came from.
             let mut raw = serde_json::Map::new();
-            let mut origin: BTreeMap<String, Span> = BTreeMap::new();
+            // Where each param was written: the file (`None`) or an override.
+            let mut origin: BTreeMap<String, (Span, Option<&Override>)> = BTreeMap::new();
             for (key, p) in &decl.params {
                 if known.contains(&key.as_str()) {
                     raw.insert(key.clone(), to_json(&p.value));
-                    origin.insert(key.clone(), p.value_span.clone());
+                    origin.insert(key.clone(), (p.value_span.clone(), None));
                 } else {
                     errors.push(
                         self.diag(
@@ -658,7 +760,8 @@ impl PipelineFile {
             for o in overrides.iter().filter(|o| o.stage == decl.name) {
                 if o.param == "kind" || o.param == "in" {
                     errors.push(
-                        self.diag(
+                        at(
+                            o,
                             o.key_span.clone(),
                             format!("a variant can override params, not `{}`", o.param),
                         )
@@ -666,10 +769,11 @@ impl PipelineFile {
                     );
                 } else if known.contains(&o.param.as_str()) {
                     raw.insert(o.param.clone(), to_json(&o.value));
-                    origin.insert(o.param.clone(), o.value_span.clone());
+                    origin.insert(o.param.clone(), (o.value_span.clone(), Some(*o)));
                 } else {
                     errors.push(
-                        self.diag(
+                        at(
+                            o,
                             o.key_span.clone(),
                             format!(
                                 "variant overrides `{}.{}`, but kind `{}` has no param `{}`",
@@ -684,17 +788,24 @@ impl PipelineFile {
                 Ok(p) => p,
                 Err(e) => {
                     let top = e.path.split(['.', '[']).next().unwrap_or("");
-                    let span = origin.get(top).cloned().unwrap_or(decl.name_span.clone());
-                    let at = if top.is_empty() {
+                    let (span, written_in) = origin
+                        .get(top)
+                        .cloned()
+                        .unwrap_or((decl.name_span.clone(), None));
+                    let path = if top.is_empty() {
                         String::new()
                     } else {
                         format!(" `{}`", e.path)
                     };
                     let default = defaults.get(top).map(|d| format!("the default is {d}"));
-                    let mut d = self.diag(
-                        span,
-                        format!("invalid param{at} for stage `{}`: {}", decl.name, e.message),
+                    let message = format!(
+                        "invalid param{path} for stage `{}`: {}",
+                        decl.name, e.message
                     );
+                    let mut d = match written_in {
+                        Some(o) => at(o, span, message),
+                        None => self.diag(span, message),
+                    };
                     if let Some(default) = default {
                         d = d.help(default);
                     }
@@ -859,7 +970,12 @@ impl PipelineFile {
         Ok(Plan {
             pipeline: self.name.clone(),
             file: self.path.clone(),
-            variant: variant.map(str::to_string),
+            variant: if settings.is_empty() {
+                variant.map(str::to_string)
+            } else {
+                let hash = blake3::hash(settings.text.as_bytes()).to_hex();
+                Some(format!("{}+{}", variant.unwrap_or("base"), &hash[..8]))
+            },
             seed: self.seed,
             base_dir: if base_dir.as_os_str().is_empty() {
                 PathBuf::from(".")
@@ -869,6 +985,7 @@ impl PipelineFile {
             stages: ordered,
             partial: false,
             force: Vec::new(),
+            settings: settings.args(),
         })
     }
 }
@@ -881,6 +998,133 @@ fn non_finite(v: &toml::Value) -> Option<f64> {
         toml::Value::Table(t) => t.values().find_map(non_finite),
         _ => None,
     }
+}
+
+/// The top-level tables of a pipeline file.
+const SECTIONS: [&str; 4] = ["pipeline", "stage", "variant", "grid"];
+
+/// The most variants one `[grid]` may expand into.
+const MAX_GRID_VARIANTS: usize = 1000;
+
+/// The `"stage.param" = value` entries of a `[variant.NAME]` or `[grid]` table.
+fn overrides_in(
+    table: &DeTable,
+    entries: &toml::Table,
+    errors: &mut Vec<Diagnostic>,
+    diag: &dyn Fn(Span, String) -> Diagnostic,
+) -> Vec<Override> {
+    let mut overrides = Vec::new();
+    for (key, value) in entries {
+        let (key_span, value_span) = spans_of(table, key).unwrap_or_default();
+        match (key.split_once('.'), value) {
+            (Some((stage, param)), _) => overrides.push(Override {
+                stage: stage.into(),
+                param: param.into(),
+                value: value.clone(),
+                key_span,
+                value_span,
+                written: Written::File,
+            }),
+            // Unquoted dotted keys (scans.views = 1) arrive as a nested table.
+            (None, toml::Value::Table(params)) => {
+                let inner = subtable(table, key);
+                for (param, value) in params {
+                    let (k, v) = inner
+                        .and_then(|t| spans_of(t, param))
+                        .unwrap_or((key_span.clone(), value_span.clone()));
+                    overrides.push(Override {
+                        stage: key.clone(),
+                        param: param.clone(),
+                        value: value.clone(),
+                        key_span: k,
+                        value_span: v,
+                        written: Written::File,
+                    });
+                }
+            }
+            (None, _) => errors.push(
+                diag(key_span, format!("key `{key}` must be \"stage.param\"")).help(format!(
+                    "write \"STAGE.{key}\" = ..., naming the stage whose param it sets"
+                )),
+            ),
+        }
+    }
+    overrides
+}
+
+/// `[grid]`: every combination of its lists of values, as variants named by the values
+/// (`epochs=20,latent=64`; the stage is named too where two stages share a param name).
+fn grid_variants(
+    axes: &[Override],
+    errors: &mut Vec<Diagnostic>,
+    diag: &dyn Fn(Span, String) -> Diagnostic,
+) -> Vec<VariantDecl> {
+    let mut lists = Vec::new();
+    for axis in axes {
+        match &axis.value {
+            toml::Value::Array(values) if !values.is_empty() => lists.push(values.as_slice()),
+            _ => {
+                errors.push(
+                    diag(
+                        axis.value_span.clone(),
+                        format!(
+                            "`grid` takes a list of values for \"{}.{}\"",
+                            axis.stage, axis.param
+                        ),
+                    )
+                    .help("write e.g. \"train.epochs\" = [20, 40, 60]; a list-valued param takes a list of lists"),
+                );
+                return Vec::new();
+            }
+        }
+    }
+    let count = lists.iter().map(|l| l.len()).product::<usize>();
+    if axes.is_empty() || count > MAX_GRID_VARIANTS {
+        if count > MAX_GRID_VARIANTS {
+            errors.push(diag(
+                axes[0].key_span.clone(),
+                format!("`grid` expands into {count} variants, more than {MAX_GRID_VARIANTS}"),
+            ));
+        }
+        return Vec::new();
+    }
+    let label = |axis: &Override| {
+        let shared = axes.iter().filter(|a| a.param == axis.param).count() > 1;
+        if shared {
+            format!("{}.{}", axis.stage, axis.param)
+        } else {
+            axis.param.clone()
+        }
+    };
+    (0..count)
+        .map(|mut n| {
+            let mut overrides = Vec::new();
+            let mut name = Vec::new();
+            for (axis, values) in axes.iter().zip(&lists) {
+                let value = values[n % values.len()].clone();
+                n /= values.len();
+                let shown = match &value {
+                    toml::Value::String(s) => s.clone(),
+                    other => other.to_string(),
+                };
+                name.push(format!(
+                    "{}={}",
+                    label(axis),
+                    shown.replace(['/', ' '], "_")
+                ));
+                overrides.push(Override {
+                    value,
+                    ..axis.clone()
+                });
+            }
+            VariantDecl {
+                name: name.join(","),
+                name_span: axes[0].key_span.clone(),
+                overrides,
+                from_grid: true,
+            }
+        })
+        .collect()
 }
 
 fn valid_name(s: &str) -> bool {

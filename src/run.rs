@@ -488,7 +488,7 @@ fn already_cached(
 
 /// The pipeline file as run records name it: its canonical path, so that the same file
 /// reached by another relative path finds its records.
-fn record_file(plan: &Plan) -> String {
+pub fn record_file(plan: &Plan) -> String {
     std::fs::canonicalize(&plan.file)
         .unwrap_or_else(|_| plan.file.clone())
         .display()
@@ -673,6 +673,7 @@ pub fn run(
         variant: plan.variant_label().to_string(),
         file: record_file(plan),
         stages,
+        settings: plan.settings.clone(),
         interrupted,
     });
     if let Some((stage, message)) = failure {

@@ -305,3 +305,81 @@ fn show_gives_the_last_result_of_a_stale_stage_and_says_so() {
         "the 2-view scans of the last run"
     );
 }
+
+#[test]
+fn settings_on_the_command_line_run_as_a_variant_of_their_own_and_are_compared() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let set = p.run(&["run", "p.toml", "-s", "scans.views=3", "--json"]);
+    assert_eq!(set.code, 0, "{}", set.stderr);
+    let report = set.json();
+    assert!(
+        report["variant"].as_str().unwrap().starts_with("base+"),
+        "{report}"
+    );
+    // Only what the setting changes runs again.
+    assert_eq!(set.state("objects"), "cached");
+    assert_eq!(set.state("scans"), "executed");
+    // The base run is untouched, and the recorded setting is compared beside it.
+    let status = p.run(&["status", "p.toml", "--json"]);
+    status.assert_all("fresh");
+    let csv = p.run(&["compare", "p.toml", "--format", "csv"]);
+    let lines: Vec<&str> = csv.stdout.lines().collect();
+    assert_eq!(
+        lines[0], "kind,name,base,fine,three_views,base -s scans.views=3",
+        "{}",
+        csv.stdout
+    );
+    assert!(
+        lines.contains(&"param,scans.views,2,2,3,3"),
+        "{}",
+        csv.stdout
+    );
+
+    // Errors point into the argument, as they point into the file.
+    let bad = p.run(&["run", "p.toml", "-s", "voxels.size=big"]);
+    assert_ne!(bad.code, 0);
+    for text in [
+        "command line (-s):1:13",
+        "voxels.size=big",
+        "expected a non-negative integer",
+    ] {
+        assert!(bad.stderr.contains(text), "{text}: {}", bad.stderr);
+    }
+    let unknown = p.run(&["status", "p.toml", "-s", "voxel.size=8"]);
+    assert!(
+        unknown.stderr.contains("did you mean `voxels`"),
+        "{}",
+        unknown.stderr
+    );
+    let bare = p.run(&["run", "p.toml", "-s", "voxels"]);
+    assert!(bare.stderr.contains("STAGE.PARAM=VALUE"), "{}", bare.stderr);
+}
+
+#[test]
+fn a_grid_expands_into_one_variant_per_combination() {
+    let p = Project::new();
+    p.write(
+        "p.toml",
+        &format!("{SMALL}\n[grid]\n\"scans.views\" = [1, 2]\n\"voxels.size\" = [8, 16]\n"),
+    );
+    let check = p.run(&["check", "p.toml"]);
+    assert_eq!(check.code, 0, "{}", check.stderr);
+    assert!(check.stdout.contains("6 variants"), "{}", check.stdout);
+    let run = p.run(&["run", "p.toml", "--variant", "views=1,size=8", "--json"]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let csv = p.run(&["compare", "p.toml", "--format", "csv"]);
+    let header = csv.stdout.lines().next().unwrap().to_string();
+    assert_eq!(
+        header,
+        r#"kind,name,base,fine,three_views,"views=1,size=8","views=2,size=8","views=1,size=16","views=2,size=16""#
+    );
+    p.write("p.toml", &format!("{SMALL}\n[grid]\n\"scans.views\" = 1\n"));
+    let bad = p.run(&["check", "p.toml"]);
+    assert!(
+        bad.stderr.contains("`grid` takes a list of values") && bad.stderr.contains("p.toml:"),
+        "{}",
+        bad.stderr
+    );
+}
