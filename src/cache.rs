@@ -180,13 +180,26 @@ pub struct RunRecord {
     pub interrupted: Vec<(String, String)>,
 }
 
+/// A stage result `gc` removes: the stage that computed it, its kind, the pipeline and
+/// variant that last used it ("?" when no record says), and the bytes of its outputs
+/// that go with it.
+#[derive(Debug)]
+pub struct GcResult {
+    pub stage: String,
+    pub kind: String,
+    pub pipeline: String,
+    pub variant: String,
+    pub bytes: u64,
+}
+
 #[derive(Debug, Default)]
 pub struct GcReport {
     pub artifacts: Vec<PathBuf>,
     pub manifests: Vec<PathBuf>,
-    /// For each removed manifest that could be read: the stage that computed it, its
-    /// kind, and the bytes of its outputs that go with it.
-    pub results: Vec<(String, String, u64)>,
+    /// Each removed manifest that could be read.
+    pub results: Vec<GcResult>,
+    /// Records of runs older than the last `keep_last` of their variant (among `other`).
+    pub forgotten_runs: usize,
     /// Checkpoint folders of stages no recorded run is still computing or may resume.
     pub checkpoints: Vec<PathBuf>,
     pub other: Vec<PathBuf>,
@@ -511,7 +524,26 @@ impl Cache {
         }
         let bytes = serde_json::to_vec_pretty(record).expect("run records serialize");
         let path = self.run_path(&record.pipeline, &record.file, &record.variant);
+        // The record it replaces goes to the variant's history, which `gc --keep-last`
+        // keeps results of.
+        if let Ok(old) = fs::read(&path) {
+            let nanos = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos());
+            let history = self
+                .history_dir(&path)
+                .join(format!("{nanos:024}-{}.json", std::process::id()));
+            self.write_atomic(&history, &old)?;
+        }
         self.write_atomic(&path, &bytes)
+    }
+
+    /// Where the earlier records of the run record at `path` are kept.
+    fn history_dir(&self, record: &Path) -> PathBuf {
+        let variant = record
+            .file_stem()
+            .map_or("".into(), |s| s.to_string_lossy().into_owned());
+        record.with_file_name(HISTORY).join(variant)
     }
 
     /// The last run of `variant` of the pipeline `pipeline` in `file` (its canonical path).
@@ -519,20 +551,40 @@ impl Cache {
         parse_run(&fs::read(self.run_path(pipeline, file, variant)).ok()?).ok()
     }
 
-    /// The recorded runs of the pipeline `pipeline` in `file`, one per variant.
+    /// The latest recorded runs of the pipeline `pipeline` in `file`, one per variant.
     pub fn runs_of(&self, pipeline: &str, file: &str) -> Vec<RunRecord> {
         let dir = self.run_path(pipeline, file, "x");
         files_under(dir.parent().expect("run records are in a folder"))
             .iter()
+            .filter(|path| !is_history(path))
             .filter_map(|path| parse_run(&fs::read(path).ok()?).ok())
             .collect()
     }
 
-    /// Every run record; one that does not parse is an error, since `gc` would otherwise
-    /// delete everything it protects.
-    fn runs(&self) -> Result<Vec<RunRecord>, CacheError> {
+    /// Every run record, the earlier runs of each variant (newest first) after the
+    /// latest: (record, how many runs of its variant came after it). One that does not
+    /// parse is an error, since `gc` would otherwise delete everything it protects.
+    fn runs(&self) -> Result<Vec<(RunRecord, usize, PathBuf)>, CacheError> {
         let mut records = Vec::new();
-        for path in self.files_under("runs") {
+        let mut paths = self.files_under("runs");
+        // Latest first, then each history newest first: its rank is its age.
+        paths.sort_by_key(|p| {
+            (
+                is_history(p),
+                p.parent().map(Path::to_path_buf),
+                std::cmp::Reverse(p.clone()),
+            )
+        });
+        let mut age: BTreeMap<PathBuf, usize> = BTreeMap::new();
+        for path in paths {
+            let rank = if is_history(&path) {
+                let folder = path.parent().expect("history records are in a folder");
+                let n = age.entry(folder.to_path_buf()).or_insert(0);
+                *n += 1;
+                *n
+            } else {
+                0
+            };
             let bytes = fs::read(&path).map_err(io_err(&path))?;
             let record = parse_run(&bytes).map_err(|why| CacheError::Corrupt {
                 path: path.display().to_string(),
@@ -540,7 +592,7 @@ impl Cache {
                     "run record {why}; fix or delete it (gc would otherwise remove the results it keeps)"
                 ),
             })?;
-            records.push(record);
+            records.push((record, rank, path));
         }
         Ok(records)
     }
@@ -551,11 +603,23 @@ impl Cache {
         files_under(&self.root.join(dir))
     }
 
-    /// Removes every manifest and artifact that no recorded run references, plus leftover
-    /// temporary and lock files. With `dry_run`, only says what it would remove.
-    pub fn gc(&self, dry_run: bool) -> Result<GcReport, CacheError> {
+    /// Removes every manifest and artifact that none of the last `keep_last` runs of any
+    /// pipeline variant references (at least the latest is kept), the records of older
+    /// runs, and leftover temporary and lock files. With `dry_run`, only says what it
+    /// would remove.
+    pub fn gc(&self, dry_run: bool, keep_last: usize) -> Result<GcReport, CacheError> {
         let _lock = self.lock_exclusive()?;
-        let runs = self.runs()?;
+        let all = self.runs()?;
+        // Who last used each key, to name what goes.
+        let mut used_by: BTreeMap<&str, (&str, &str)> = BTreeMap::new();
+        for (r, _, _) in all.iter().rev() {
+            for (_, k) in &r.stages {
+                used_by.insert(k.as_str(), (r.pipeline.as_str(), r.variant.as_str()));
+            }
+        }
+        let (runs, forgotten): (Vec<_>, Vec<_>) =
+            all.iter().partition(|(_, age, _)| *age < keep_last.max(1));
+        let runs: Vec<&RunRecord> = runs.into_iter().map(|(r, _, _)| r).collect();
         let keys: BTreeSet<&str> = runs
             .iter()
             .flat_map(|r| r.stages.iter().map(|(_, k)| k.as_str()))
@@ -579,7 +643,14 @@ impl Cache {
                         .filter(|a| !live_artifacts.contains(&a.hash))
                         .map(|a| a.bytes)
                         .sum();
-                    report.results.push((m.stage, m.kind, bytes));
+                    let (pipeline, variant) = used_by.get(key).copied().unwrap_or(("?", "?"));
+                    report.results.push(GcResult {
+                        stage: m.stage,
+                        kind: m.kind,
+                        pipeline: pipeline.to_string(),
+                        variant: variant.to_string(),
+                        bytes,
+                    });
                 }
                 report.manifests.push(path);
             }
@@ -612,6 +683,10 @@ impl Cache {
         }
         report.other.extend(self.files_under("tmp"));
         report.other.extend(self.files_under("locks"));
+        report.forgotten_runs = forgotten.len();
+        report
+            .other
+            .extend(forgotten.into_iter().map(|(_, _, path)| path.clone()));
         if !dry_run {
             for path in report
                 .manifests
@@ -727,6 +802,20 @@ impl Manifest {
         self.outputs.values().all(|a| is_hash(&a.hash))
             && self.inputs.values().all(|i| is_hash(&i.hash))
     }
+}
+
+/// The folder, beside a pipeline's run records, of the records they replaced.
+const HISTORY: &str = "history";
+
+/// Whether `path` is an earlier record: `runs/PIPELINE/history/VARIANT/RECORD.json`.
+fn is_history(path: &Path) -> bool {
+    let names: Vec<_> = path
+        .ancestors()
+        .skip(1)
+        .take(4)
+        .map(Path::file_name)
+        .collect();
+    matches!(names.as_slice(), [_, Some(h), _, Some(r)] if *h == HISTORY && *r == "runs")
 }
 
 fn parse_run(bytes: &[u8]) -> Result<RunRecord, String> {

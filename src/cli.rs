@@ -146,6 +146,17 @@ enum Command {
         #[arg(long, default_value_t = 5)]
         rows: usize,
     },
+    /// Print where a stage's output file is, for scripts (Arrow IPC; fails if stale).
+    /// Without a stage: every fresh output as `stage.output<TAB>path`.
+    Path {
+        pipeline: PathBuf,
+        stage: Option<String>,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Which output (default: the stage's main output).
+        #[arg(long)]
+        output: Option<String>,
+    },
     /// Write one object's grid (.ply, .obj, .binvox), one view's depth (.png), or a grasp of
     /// `grasp.eval` for a robot (.json) or to look at with its object (.obj, .ply).
     Export {
@@ -172,6 +183,10 @@ enum Command {
     Gc {
         #[arg(long)]
         dry_run: bool,
+        /// Keep the results of the last N runs of each pipeline variant (default: the
+        /// latest only).
+        #[arg(long, default_value_t = 1, value_name = "N")]
+        keep_last: usize,
     },
     /// Check every cached file; exit non-zero naming the bad ones.
     Verify {
@@ -461,6 +476,42 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Path {
+            pipeline,
+            stage,
+            variant,
+            output,
+        } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
+            let cache = open_read_only_cache(&cli.cache)?;
+            let Some(stage) = stage else {
+                let (_, manifests) = run::inspect(&plan, &cache);
+                for (s, m) in plan.stages.iter().zip(manifests) {
+                    for (name, artifact) in m.iter().flat_map(|m| &m.outputs) {
+                        outln!(
+                            "{}.{name}\t{}",
+                            s.name,
+                            cache.artifact_path(&artifact.hash).display()
+                        );
+                    }
+                }
+                return Ok(ExitCode::SUCCESS);
+            };
+            let index = plan.stage_named(&stage)?;
+            let manifest =
+                run::fresh_manifest(&plan, &cache, &stage).map_err(|e| format!("error: {e}"))?;
+            let name =
+                output.unwrap_or_else(|| plan.stages[index].stage.outputs()[0].name.to_string());
+            let artifact = manifest.outputs.get(&name).ok_or_else(|| {
+                let have: Vec<&str> = manifest.outputs.keys().map(String::as_str).collect();
+                format!(
+                    "error: stage `{stage}` has no output `{name}` (it has: {})",
+                    have.join(", ")
+                )
+            })?;
+            outln!("{}", cache.artifact_path(&artifact.hash).display());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Export {
             pipeline,
             stage,
@@ -500,14 +551,27 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             outln!("{line}");
             Ok(ExitCode::SUCCESS)
         }
-        Command::Gc { dry_run } => {
+        Command::Gc { dry_run, keep_last } => {
             let cache = open_existing_cache(&cli.cache)?;
-            let r = cache.gc(dry_run).map_err(|e| format!("error: {e}"))?;
+            let r = cache
+                .gc(dry_run, keep_last)
+                .map_err(|e| format!("error: {e}"))?;
             let verb = if dry_run { "would remove" } else { "removed" };
-            for (stage, kind, bytes) in &r.results {
+            for g in &r.results {
                 outln!(
-                    "{verb} a result of stage `{stage}` ({kind}), {:.1} MB",
-                    *bytes as f64 / 1e6
+                    "{verb} a result of stage `{}` ({}) of {} / {}, {:.1} MB",
+                    g.stage,
+                    g.kind,
+                    g.pipeline,
+                    g.variant,
+                    g.bytes as f64 / 1e6
+                );
+            }
+            if r.forgotten_runs > 0 {
+                outln!(
+                    "{verb} the records of {} runs older than the last {} of their variant",
+                    r.forgotten_runs,
+                    keep_last.max(1)
                 );
             }
             for p in &r.checkpoints {

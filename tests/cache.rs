@@ -362,6 +362,36 @@ fn gc_keeps_what_recorded_runs_use() {
 }
 
 #[test]
+fn gc_keep_last_keeps_the_results_of_earlier_runs_of_a_variant() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    edit(&p, "views = 2", "views = 5");
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    // The first run's scans and partials are the previous run's: kept with --keep-last 2.
+    let dry = p.run(&["gc", "--dry-run", "--keep-last", "2"]);
+    assert!(
+        dry.stdout.contains("would remove 0 artifacts"),
+        "{}",
+        dry.stdout
+    );
+    // Without it, only the latest run counts, and the dry run names what goes and whose.
+    let dry = p.run(&["gc", "--dry-run"]);
+    for text in [
+        "would remove a result of stage `scans` (scans) of small / base",
+        "would remove a result of stage `partials` (partials) of small / base",
+        "would remove the records of 1 runs older than the last 1",
+    ] {
+        assert!(dry.stdout.contains(text), "{text}: {}", dry.stdout);
+    }
+    assert_eq!(p.run(&["gc", "--keep-last", "2"]).code, 0);
+    edit(&p, "views = 5", "views = 2");
+    let back = p.run(&["run", "p.toml", "--json"]);
+    back.assert_all("cached");
+    assert_eq!(p.run(&["verify"]).code, 0);
+}
+
+#[test]
 fn a_run_of_named_stages_runs_them_and_what_they_need_and_keeps_the_rest() {
     let p = Project::new();
     p.write("p.toml", SMALL);

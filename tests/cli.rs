@@ -383,3 +383,40 @@ fn a_grid_expands_into_one_variant_per_combination() {
         bad.stderr
     );
 }
+
+#[test]
+fn path_names_a_fresh_output_file_for_scripts_and_refuses_a_stale_one() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    let stale = p.run(&["path", "p.toml", "voxels"]);
+    assert_ne!(stale.code, 0);
+    assert!(
+        stale.stderr.contains("run the pipeline first"),
+        "{}",
+        stale.stderr
+    );
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let path = p.run(&["path", "p.toml", "voxels"]);
+    assert_eq!(path.code, 0, "{}", path.stderr);
+    let file = std::path::PathBuf::from(path.stdout.trim());
+    assert!(
+        file.is_file() && file.extension().unwrap() == "arrow",
+        "{file:?}"
+    );
+    let shown = p.run(&["show", "p.toml", "voxels"]);
+    assert!(shown.stdout.contains(&file.display().to_string()));
+    let all = p.run(&["path", "p.toml"]);
+    assert!(
+        all.stdout.lines().any(|l| l.starts_with("scans.views\t")),
+        "{}",
+        all.stdout
+    );
+    let wrong = p.run(&["path", "p.toml", "voxels", "--output", "nope"]);
+    assert!(
+        wrong
+            .stderr
+            .contains("has no output `nope` (it has: grids)"),
+        "{}",
+        wrong.stderr
+    );
+}

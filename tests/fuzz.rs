@@ -255,7 +255,7 @@ fn damaged_cache_files_are_found_by_verify_and_never_used() {
             let _ = cache.verify(false);
             // A rerun never trusts the damaged file: it recomputes or fails cleanly.
             let _ = run::run(&plan, &cache, 2, &Reporter::new(), &AtomicBool::new(false));
-            let _ = cache.gc(true);
+            let _ = cache.gc(true, 1);
             let _ = cache.verify(true);
             std::fs::write(&files[i], &originals[i]).unwrap();
             prop_assert_eq!(

@@ -406,7 +406,7 @@ fn gc_keeps_the_checkpoints_a_rerun_can_resume_and_removes_abandoned_ones() {
 
     assert!(run_with("fail = true\nepochs = 3").is_err());
     assert_eq!(checkpoints(), 1);
-    let kept = cache.gc(false).unwrap();
+    let kept = cache.gc(false, 1).unwrap();
     assert!(kept.checkpoints.is_empty(), "{kept:?}");
     assert_eq!(
         checkpoints(),
@@ -421,7 +421,7 @@ fn gc_keeps_the_checkpoints_a_rerun_can_resume_and_removes_abandoned_ones() {
         1,
         "a finished stage's own checkpoints are removed at once"
     );
-    let removed = cache.gc(false).unwrap();
+    let removed = cache.gc(false, 1).unwrap();
     assert_eq!(removed.checkpoints.len(), 1, "{removed:?}");
     assert_eq!(checkpoints(), 0);
 }
