@@ -897,6 +897,36 @@ impl PipelineFile {
                         None => continue, // its kind is unknown: reported above
                     },
                 };
+                let needs = kind.inputs().iter().find(|s| s.name == input.slot);
+                let gives = registry
+                    .get(&producer.kind)
+                    .and_then(|k| k.outputs().iter().find(|s| s.name == output));
+                if let (Some(needs), Some(gives)) = (needs, gives)
+                    && !needs.columns.is_empty()
+                    && !gives.columns.is_empty()
+                {
+                    let missing: Vec<&str> = (needs.columns.iter())
+                        .filter(|c| !gives.columns.contains(c))
+                        .copied()
+                        .collect();
+                    if !missing.is_empty() {
+                        errors.push(
+                            self.diag(
+                                input.span.clone(),
+                                format!(
+                                    "input `{}` of stage `{}` reads columns {} that `{}.{output}` (kind `{}`) does not have",
+                                    input.slot,
+                                    decl.name,
+                                    missing.iter().map(|c| format!("`{c}`")).collect::<Vec<_>>().join(", "),
+                                    producer.name,
+                                    producer.kind
+                                ),
+                            )
+                            .help(format!("`{}` takes {}", input.slot, needs.doc)),
+                        );
+                        continue;
+                    }
+                }
                 inputs.push((input.slot.clone(), from, output));
             }
             planned.push((

@@ -227,3 +227,26 @@ fn mesh_folder_import_repairs_and_reports_junk() {
     assert_ne!(strict.code, 0);
     assert!(strict.stderr.contains("broken.off"), "{}", strict.stderr);
 }
+
+#[test]
+fn an_input_wired_to_a_table_without_its_columns_is_refused_before_a_run() {
+    let wired = |truth: &str| {
+        format!(
+            "{SMALL}\n[stage.partial_input]\nkind = \"partial_input\"\nin = {{ partials = \"partials\", split = \"split\" }}\n\n[stage.metrics]\nkind = \"metrics\"\nin = {{ reconstructions = [\"partial_input\"], truth = \"{truth}\" }}\n"
+        )
+    };
+    let e = check_error(&wired("scans"));
+    for text in [
+        "input `truth` of stage `metrics` reads columns `size`",
+        "that `scans.views` (kind `scans`) does not have",
+        "p.toml:",
+        "truth = \"scans\"",
+        "the `grids` table of a `voxels` stage",
+    ] {
+        assert!(e.contains(text), "{text}: {e}");
+    }
+    let p = Project::new();
+    p.write("p.toml", &wired("voxels"));
+    let ok = p.run(&["check", "p.toml"]);
+    assert_eq!(ok.code, 0, "{}", ok.stderr);
+}

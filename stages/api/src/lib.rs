@@ -26,6 +26,10 @@ pub struct Slot {
     pub doc: &'static str,
     /// An input that takes a list of tables (`in = { x = ["a", "b"] }`), in order.
     pub many: bool,
+    /// Of an input: the columns it reads; of an output: columns it surely has (see
+    /// [`columns`]). `check` refuses an input wired to an output without them; empty
+    /// says nothing.
+    pub columns: &'static [&'static str],
 }
 
 impl Slot {
@@ -34,6 +38,7 @@ impl Slot {
             name,
             doc,
             many: false,
+            columns: &[],
         }
     }
 
@@ -43,8 +48,72 @@ impl Slot {
             name,
             doc,
             many: true,
+            columns: &[],
         }
     }
+
+    pub const fn with_columns(mut self, columns: &'static [&'static str]) -> Self {
+        self.columns = columns;
+        self
+    }
+}
+
+/// The columns of the tables stages hand each other, which `check` matches between an
+/// output and the input wired to it, so that `truth = "scans"` is an error before a run.
+pub mod columns {
+    /// Objects: a `meshes` table.
+    pub const MESHES: &[&str] = &["object_id", "category", "vertices", "triangles"];
+    /// Depth views: a `scans` stage's `views`.
+    pub const VIEWS: &[&str] = &[
+        "object_id",
+        "category",
+        "view",
+        "pose",
+        "intrinsics",
+        "points",
+    ];
+    /// One grid per object in its grid box: a `voxels` stage's `grids`.
+    pub const GRIDS: &[&str] = &[
+        "object_id",
+        "category",
+        "size",
+        "origin_x",
+        "origin_y",
+        "origin_z",
+        "voxel_m",
+        "grid",
+    ];
+    /// One grid per object and view, with the space seen empty: `partials`.
+    pub const PARTIALS: &[&str] = &[
+        "object_id",
+        "category",
+        "view",
+        "size",
+        "origin_x",
+        "origin_y",
+        "origin_z",
+        "voxel_m",
+        "grid",
+        "free",
+    ];
+    /// Each object's split.
+    pub const SPLIT: &[&str] = &["object_id", "category", "split"];
+    /// One grid per object, method and view count.
+    pub const RECONSTRUCTIONS: &[&str] = &[
+        "object_id",
+        "category",
+        "split",
+        "method",
+        "views",
+        "size",
+        "origin_x",
+        "origin_y",
+        "origin_z",
+        "voxel_m",
+        "grid",
+    ];
+    /// What any per-object table has.
+    pub const OBJECTS: &[&str] = &["object_id", "category"];
 }
 
 /// Why a stage could not produce its outputs.

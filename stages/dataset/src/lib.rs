@@ -41,14 +41,16 @@ impl Stage for Split {
     const KIND: &'static str = "split";
     const VERSION: u32 = 2;
     const DOC: &'static str = "A seeded split by object within each category: round(n * test_fraction) test objects (at least one when n >= 2), then round(rest * validation_fraction) validation objects (at least one when validation_fraction > 0 and two would stay to train on), the rest train; and whole unseen categories.";
-    const INPUTS: &'static [Slot] = &[Slot::new(
-        "objects",
-        "any table with object_id and category columns",
-    )];
+    const INPUTS: &'static [Slot] =
+        &[
+            Slot::new("objects", "any table with object_id and category columns")
+                .with_columns(volgrasp_api::columns::OBJECTS),
+        ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "split",
         "object_id, category, split (train, validation, test or unseen)",
-    )];
+    )
+    .with_columns(volgrasp_api::columns::SPLIT)];
 
     fn validate(&self, p: &SplitParams) -> Result<(), ParamError> {
         for (name, value) in [

@@ -98,7 +98,7 @@ impl Stage for Objects {
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "meshes",
         "object_id, category, source, vertices (flat xyz, m), triangles (flat indices), volume_m3, repair counts",
-    )];
+    ).with_columns(volgrasp_api::columns::MESHES)];
 
     fn validate(&self, p: &ObjectsParams) -> Result<(), ParamError> {
         p.source.check("path/to/meshes")?;

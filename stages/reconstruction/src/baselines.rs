@@ -42,11 +42,13 @@ fn validate_views(p: &ViewsParams) -> Result<(), ParamError> {
     check_views_and_subset(&p.views, &p.subset)
 }
 
-const SPLIT: Slot = Slot::new("split", "the `split` table of a `split` stage");
+const SPLIT: Slot = Slot::new("split", "the `split` table of a `split` stage")
+    .with_columns(volgrasp_api::columns::SPLIT);
 const OUT: &[Slot] = &[Slot::new(
     "reconstructions",
     "object_id, category, split, method, views, grid box, grid (bit-packed), occupied",
-)];
+)
+.with_columns(volgrasp_api::columns::RECONSTRUCTIONS)];
 
 pub struct PartialInput;
 
@@ -56,7 +58,8 @@ impl Stage for PartialInput {
     const VERSION: u32 = 2;
     const DOC: &'static str = "The floor: the union of an object's partial input grids for 1..n views, as a reconstruction (method `partial_input`).";
     const INPUTS: &'static [Slot] = &[
-        Slot::new("partials", "the `grids` table of a `partials` stage"),
+        Slot::new("partials", "the `grids` table of a `partials` stage")
+            .with_columns(volgrasp_api::columns::PARTIALS),
         SPLIT,
     ];
     const OUTPUTS: &'static [Slot] = OUT;
@@ -145,11 +148,13 @@ impl Stage for SpaceCarving {
         Slot::new(
             "scans",
             "the `views` table of a `scans` stage (poses, intrinsics and points)",
-        ),
+        )
+        .with_columns(volgrasp_api::columns::VIEWS),
         Slot::new(
             "voxels",
             "the `grids` table of a `voxels` stage (for each object's grid box)",
-        ),
+        )
+        .with_columns(volgrasp_api::columns::GRIDS),
         SPLIT,
     ];
     const OUTPUTS: &'static [Slot] = OUT;

@@ -107,8 +107,10 @@ impl Stage for Metrics {
         Slot::many(
             "reconstructions",
             "reconstructions tables, one or more methods each",
-        ),
-        Slot::new("truth", "the `grids` table of a `voxels` stage"),
+        )
+        .with_columns(volgrasp_api::columns::RECONSTRUCTIONS),
+        Slot::new("truth", "the `grids` table of a `voxels` stage")
+            .with_columns(volgrasp_api::columns::GRIDS),
     ];
     const HEADLINES: &'static [Headline] = &[Headline {
         output: "by_category",

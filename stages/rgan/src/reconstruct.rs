@@ -54,17 +54,20 @@ impl Stage for Reconstruct {
     const DOC: &'static str = "Reconstructs each held-out object from 1..n of its partial views with a trained generator: occupancy probabilities and the thresholded grid, as a `reconstructions` table.";
     const INPUTS: &'static [Slot] = &[
         Slot::new("model", "the `model` output of an `rgan.train` stage"),
-        Slot::new("partials", "the `grids` table of a `partials` stage"),
+        Slot::new("partials", "the `grids` table of a `partials` stage")
+            .with_columns(volgrasp_api::columns::PARTIALS),
         Slot::new(
             "targets",
             "the `grids` table of a `voxels` stage (for the grid boxes)",
-        ),
-        Slot::new("split", "the `split` table of a `split` stage"),
+        )
+        .with_columns(volgrasp_api::columns::GRIDS),
+        Slot::new("split", "the `split` table of a `split` stage")
+            .with_columns(volgrasp_api::columns::SPLIT),
     ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "reconstructions",
         "object_id, category, split, method, views, grid box, grid (bit-packed), occupied, probabilities",
-    )];
+    ).with_columns(volgrasp_api::columns::RECONSTRUCTIONS)];
 
     fn backend(&self) -> Option<&'static str> {
         Some(crate::BACKEND)

@@ -153,12 +153,15 @@ impl Stage for RganTrain {
         Slot::new(
             "partials",
             "the `grids` table of a `partials` stage: the inputs X_i",
-        ),
+        )
+        .with_columns(volgrasp_api::columns::PARTIALS),
         Slot::new(
             "targets",
             "the `grids` table of a `voxels` stage: the solids Y",
-        ),
-        Slot::new("split", "the `split` table of a `split` stage"),
+        )
+        .with_columns(volgrasp_api::columns::GRIDS),
+        Slot::new("split", "the `split` table of a `split` stage")
+            .with_columns(volgrasp_api::columns::SPLIT),
     ];
     const OUTPUTS: &'static [Slot] = &[
         Slot::new(

@@ -70,14 +70,15 @@ impl Stage for Scans {
     const KIND: &'static str = "scans";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Synthetic depth scans: a pinhole depth camera at `distance_m` on an arc over azimuth 0..180 degrees (optionally raised by `elevation_deg`), depth by z-buffer rasterization, optional seeded noise and dropout. Each view's points are back-projected into the object frame.";
-    const INPUTS: &'static [Slot] = &[Slot::new(
-        "objects",
-        "the `meshes` table of an `objects` stage",
-    )];
+    const INPUTS: &'static [Slot] =
+        &[
+            Slot::new("objects", "the `meshes` table of an `objects` stage")
+                .with_columns(volgrasp_api::columns::MESHES),
+        ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "views",
         "object_id, category, view, azimuth_deg, elevation_deg, pose (camera-to-object 4x4, row-major), intrinsics, points (flat xyz, object frame), depth (if keep_depth)",
-    )];
+    ).with_columns(volgrasp_api::columns::VIEWS)];
 
     fn validate(&self, p: &ScansParams) -> Result<(), ParamError> {
         if p.views == 0 {

@@ -76,16 +76,18 @@ impl Stage for Voxels {
     const VERSION: u32 = 2;
     const DOC: &'static str = "Exact solid voxelization of each mesh (interior filled, nonzero winding rule, so overlapping parts count once): a voxel is occupied when its centre is inside. Also each object's solid volume in cm3.";
     const INPUTS: &'static [Slot] = &[
-        Slot::new("objects", "the `meshes` table of an `objects` stage"),
+        Slot::new("objects", "the `meshes` table of an `objects` stage")
+            .with_columns(volgrasp_api::columns::MESHES),
         Slot::many(
             "scans",
             "with box = \"observed\": the `views` table of a `scans` stage of these objects",
-        ),
+        )
+        .with_columns(volgrasp_api::columns::VIEWS),
     ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "grids",
         "object_id, category, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied, volume_cm3, clipped",
-    )];
+    ).with_columns(volgrasp_api::columns::GRIDS)];
 
     fn validate(&self, p: &VoxelsParams) -> Result<(), ParamError> {
         if !(4..=512).contains(&p.size) {
@@ -318,16 +320,18 @@ impl Stage for Partials {
     const VERSION: u32 = 3;
     const DOC: &'static str = "Each view's back-projected points as an occupancy grid (a voxel is occupied when a point falls in it) on the same box as the object's solid grid: the network's input X_i; beside it the voxels the view sees to be empty (more than a voxel in front of the observed surface, or background).";
     const INPUTS: &'static [Slot] = &[
-        Slot::new("scans", "the `views` table of a `scans` stage"),
+        Slot::new("scans", "the `views` table of a `scans` stage")
+            .with_columns(volgrasp_api::columns::VIEWS),
         Slot::new(
             "voxels",
             "the `grids` table of a `voxels` stage (for each object's grid box)",
-        ),
+        )
+        .with_columns(volgrasp_api::columns::GRIDS),
     ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "grids",
         "object_id, category, view, size, origin_x/y/z and voxel_m (the grid box), grid (bit-packed), occupied, free (bit-packed: voxels seen empty)",
-    )];
+    ).with_columns(volgrasp_api::columns::PARTIALS)];
 
     fn run(
         &self,
@@ -445,7 +449,8 @@ impl Stage for GridChamfer {
     const DOC: &'static str = "Chamfer distance (eq. 6: sums of squared nearest-neighbour distances both ways) between each object's predicted and true grids, from `points` samples inside their surface voxels (occupied voxels with an empty face neighbour). Rows of one object in `predicted` (partial views) are united.";
     const INPUTS: &'static [Slot] = &[
         Slot::new("predicted", "a grids table: partials, a reconstruction"),
-        Slot::new("truth", "the `grids` table of a `voxels` stage"),
+        Slot::new("truth", "the `grids` table of a `voxels` stage")
+            .with_columns(volgrasp_api::columns::GRIDS),
     ];
     const OUTPUTS: &'static [Slot] = &[Slot::new(
         "distances",
