@@ -405,6 +405,18 @@ fn path_names_a_fresh_output_file_for_scripts_and_refuses_a_stale_one() {
     );
     let shown = p.run(&["show", "p.toml", "voxels"]);
     assert!(shown.stdout.contains(&file.display().to_string()));
+    // `run --json` names the same files.
+    let json = p.run(&["run", "p.toml", "--json"]).json();
+    let voxels = json["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "voxels")
+        .unwrap();
+    assert_eq!(
+        voxels["outputs"]["grids"].as_str(),
+        Some(path.stdout.trim())
+    );
     let all = p.run(&["path", "p.toml"]);
     assert!(
         all.stdout.lines().any(|l| l.starts_with("scans.views\t")),

@@ -3,7 +3,9 @@
 use plotters::prelude::*;
 use volgrasp_api::report::{Chart, ChartStyle, Series};
 
-const WIDTH: u32 = 720;
+const WIDTH: u32 = 900;
+/// The legend's column, right of the plot, so that it never hides data.
+const LEGEND: u32 = 200;
 const HEIGHT: u32 = 420;
 
 /// A colour per series, the same in every chart for the same series position.
@@ -60,6 +62,7 @@ fn y_range(chart: &Chart) -> (f64, f64) {
 fn draw(chart: &Chart, out: &mut String) -> Result<(), Box<dyn std::error::Error>> {
     let root = SVGBackend::with_string(out, (WIDTH, HEIGHT)).into_drawing_area();
     root.fill(&WHITE)?;
+    let (plot, legend) = root.split_horizontally(WIDTH - LEGEND);
     let (y0, y1) = y_range(chart);
     let categories = categories(&chart.series);
     let (x0, x1) = match chart.style {
@@ -82,7 +85,7 @@ fn draw(chart: &Chart, out: &mut String) -> Result<(), Box<dyn std::error::Error
             }
         }
     };
-    let mut ctx = ChartBuilder::on(&root)
+    let mut ctx = ChartBuilder::on(&plot)
         .caption(&chart.title, ("sans-serif", 18))
         .margin(12)
         .x_label_area_size(if chart.style == ChartStyle::Bars {
@@ -126,11 +129,7 @@ fn draw(chart: &Chart, out: &mut String) -> Result<(), Box<dyn std::error::Error
             for &(i, s) in &measured {
                 let c = colour(i);
                 let points: Vec<(f64, f64)> = finite(s).map(|p| (p.x, p.y)).collect();
-                ctx.draw_series(LineSeries::new(points.clone(), c.stroke_width(2)))?
-                    .label(&s.name)
-                    .legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                    });
+                ctx.draw_series(LineSeries::new(points.clone(), c.stroke_width(2)))?;
                 ctx.draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
                 for p in finite(s) {
                     if let Some((low, high)) = p.interval {
@@ -140,11 +139,7 @@ fn draw(chart: &Chart, out: &mut String) -> Result<(), Box<dyn std::error::Error
             }
             for s in references {
                 let points: Vec<(f64, f64)> = finite(s).map(|p| (p.x, p.y)).collect();
-                ctx.draw_series(DashedLineSeries::new(points, 6, 4, BLACK.stroke_width(1)))?
-                    .label(&s.name)
-                    .legend(|(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(1))
-                    });
+                ctx.draw_series(DashedLineSeries::new(points, 6, 4, BLACK.stroke_width(1)))?;
             }
         }
         ChartStyle::Bars => {
@@ -162,9 +157,7 @@ fn draw(chart: &Chart, out: &mut String) -> Result<(), Box<dyn std::error::Error
                 ctx.draw_series(finite(s).map(|p| {
                     let left = at(p);
                     Rectangle::new([(left, base), (left + group * 0.9, p.y)], c.filled())
-                }))?
-                .label(&s.name)
-                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
+                }))?;
                 for p in finite(s) {
                     if let Some((low, high)) = p.interval {
                         let middle = at(p) + group * 0.45;
@@ -186,11 +179,6 @@ fn draw(chart: &Chart, out: &mut String) -> Result<(), Box<dyn std::error::Error
                         BLACK.stroke_width(2),
                     ))?;
                 }
-                ctx.draw_series(std::iter::empty::<PathElement<(f64, f64)>>())?
-                    .label(&s.name)
-                    .legend(|(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2))
-                    });
             }
             // Category names under their groups, in the label area below the plot.
             for (k, name) in categories.iter().enumerate() {
@@ -203,12 +191,25 @@ fn draw(chart: &Chart, out: &mut String) -> Result<(), Box<dyn std::error::Error
             }
         }
     }
-    if !chart.series.is_empty() {
-        ctx.configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK.mix(0.4))
-            .draw()?;
+    // The legend: a swatch and a name per series, measured ones first.
+    let mut row = 0;
+    for (i, s) in &measured {
+        let y = 48 + 20 * row;
+        legend.draw(&Rectangle::new(
+            [(8, y - 5), (22, y + 5)],
+            colour(*i).filled(),
+        ))?;
+        legend.draw(&Text::new(s.name.clone(), (30, y - 7), ("sans-serif", 13)))?;
+        row += 1;
+    }
+    for s in chart.series.iter().filter(|s| s.reference) {
+        let y = 48 + 20 * row;
+        legend.draw(&PathElement::new(
+            vec![(6, y), (24, y)],
+            BLACK.stroke_width(2),
+        ))?;
+        legend.draw(&Text::new(s.name.clone(), (30, y - 7), ("sans-serif", 13)))?;
+        row += 1;
     }
     root.present()?;
     Ok(())

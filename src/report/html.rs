@@ -16,7 +16,7 @@ const STYLE: &str = "body{font-family:system-ui,sans-serif;margin:2em auto;max-w
 h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:2em}\
 table{border-collapse:collapse;font-size:.9em;margin:.5em 0}td,th{border:1px solid #ddd;padding:.25em .5em;text-align:left;vertical-align:top}\
 th{background:#f4f4f4}td.num{text-align:right;font-variant-numeric:tabular-nums}\
-.fresh{color:#1a7f37}.stale{color:#9a6700}figure{display:inline-block;margin:.5em}\
+.fresh{color:#1a7f37}.stale{color:#9a6700}figure{display:inline-block;margin:.5em;vertical-align:top}\
 figure.picture img{border:1px solid #ddd}figcaption{font-size:.85em;text-align:center;max-width:240px}\
 pre{background:#f7f7f7;padding:.6em;overflow-x:auto;font-size:.85em}.note{color:#777}\
 .dag{overflow-x:auto}";

@@ -81,7 +81,16 @@ pub fn gather(plan: &Plan, variants: &[Plan], cache: &Cache) -> Contents {
                     inputs: &inputs,
                 };
                 match stage.stage.report(&stage.params, &results) {
-                    Ok(exhibits) => section.exhibits = exhibits,
+                    Ok(mut exhibits) => {
+                        // A chart without a number to draw is left out, not drawn empty.
+                        exhibits.charts.retain(|c| {
+                            c.series
+                                .iter()
+                                .flat_map(|s| &s.points)
+                                .any(|p| p.y.is_finite())
+                        });
+                        section.exhibits = exhibits;
+                    }
                     Err(e) => section.note = Some(format!("could not draw its report: {e}")),
                 }
             }

@@ -1,13 +1,13 @@
-//! The command line: `volgrasp run | sweep | status | check | dag | show | export | gc |
-//! verify | kinds`.
+//! The command line: `volgrasp run | report | compare | diff | sweep | status | check |
+//! dag | show | path | export | gc | verify | kinds`. `flags` defines them, `print`
+//! renders what they print; this file runs them.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use arrow_array::{Array, RecordBatch};
-use clap::{Parser, Subcommand, ValueEnum};
+use arrow_array::RecordBatch;
+use clap::Parser;
 
 use crate::cache::Cache;
 use crate::output::{errln, out, outln};
@@ -16,188 +16,13 @@ use crate::progress::Reporter;
 use crate::registry::Registry;
 use crate::run::{self, Report, RunError};
 
-#[derive(Parser)]
-#[command(
-    name = "volgrasp",
-    version,
-    about = "Declarative pipelines from partial depth views to solid volumes and task-oriented grasps"
-)]
-struct Cli {
-    /// Cache folder (default ./cache).
-    #[arg(long, global = true, env = "VOLGRASP_CACHE", default_value = "cache")]
-    cache: PathBuf,
-    /// Set a param for this command only (repeatable), after the variant's: the run is
-    /// recorded as a variant of its own, `VARIANT+HASH`, and `compare` shows it.
-    #[arg(
-        short = 's',
-        long = "set",
-        global = true,
-        value_name = "STAGE.PARAM=VALUE"
-    )]
-    set: Vec<String>,
-    #[command(subcommand)]
-    command: Command,
-}
+mod flags;
+mod print;
 
-#[derive(Clone, Copy, ValueEnum)]
-enum DagFormat {
-    Text,
-    Dot,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum RowFormat {
-    Table,
-    Csv,
-    Json,
-}
-
-#[derive(Subcommand)]
-enum Command {
-    /// Run a pipeline (or one variant), skipping stages whose outputs are cached.
-    Run {
-        pipeline: PathBuf,
-        /// Run only these stages and the stages they need (default: all).
-        stages: Vec<String>,
-        #[arg(long)]
-        variant: Option<String>,
-        /// Compute this stage again although it is cached (repeat for more); stages below
-        /// it rerun only if its outputs come out different.
-        #[arg(long)]
-        force: Vec<String>,
-        /// Say what would run, and how long each took last time, without running.
-        #[arg(long)]
-        dry_run: bool,
-        /// Stages run at once (default: the number of cores).
-        #[arg(long)]
-        jobs: Option<usize>,
-        /// Print one JSON document instead of the table.
-        #[arg(long)]
-        json: bool,
-    },
-    /// Variants side by side: the params that differ and each stage's headline numbers,
-    /// from the cache (nothing runs).
-    Compare {
-        pipeline: PathBuf,
-        /// The variants to compare, in this order (`base` is the base pipeline; default:
-        /// the base and every variant).
-        #[arg(long)]
-        variant: Vec<String>,
-        #[arg(long, value_enum, default_value = "text")]
-        format: crate::compare::Format,
-    },
-    /// What differs between two variants: params and headline numbers.
-    Diff {
-        pipeline: PathBuf,
-        a: String,
-        b: String,
-        #[arg(long, value_enum, default_value = "text")]
-        format: crate::compare::Format,
-    },
-    /// Write an HTML report of a variant's results (charts, pictures, tables) from the
-    /// cache; nothing runs. `run` writes it too.
-    Report {
-        pipeline: PathBuf,
-        #[arg(long)]
-        variant: Option<String>,
-        /// Folder to write it in (default: reports/PIPELINE/VARIANT in the cache).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
-    /// Run the base pipeline and every variant, computing shared stages once.
-    Sweep {
-        pipeline: PathBuf,
-        #[arg(long)]
-        jobs: Option<usize>,
-        #[arg(long)]
-        json: bool,
-    },
-    /// Say per stage whether it is fresh or stale, and why.
-    Status {
-        pipeline: PathBuf,
-        #[arg(long)]
-        variant: Option<String>,
-        #[arg(long)]
-        json: bool,
-    },
-    /// Validate a pipeline file (every variant included) without running anything.
-    Check { pipeline: PathBuf },
-    /// Print the stage graph.
-    Dag {
-        pipeline: PathBuf,
-        #[arg(long)]
-        variant: Option<String>,
-        #[arg(long, value_enum, default_value = "text")]
-        format: DagFormat,
-    },
-    /// Print a stage output's schema, rows and file.
-    Show {
-        pipeline: PathBuf,
-        stage: String,
-        #[arg(long)]
-        variant: Option<String>,
-        /// Which output (default: the stage's main output).
-        #[arg(long)]
-        output: Option<String>,
-        /// table: a preview; csv and json: every row, for scripts.
-        #[arg(long, value_enum, default_value = "table")]
-        format: RowFormat,
-        /// Rows in the table preview.
-        #[arg(long, default_value_t = 5)]
-        rows: usize,
-    },
-    /// Print where a stage's output file is, for scripts (Arrow IPC; fails if stale).
-    /// Without a stage: every fresh output as `stage.output<TAB>path`.
-    Path {
-        pipeline: PathBuf,
-        stage: Option<String>,
-        #[arg(long)]
-        variant: Option<String>,
-        /// Which output (default: the stage's main output).
-        #[arg(long)]
-        output: Option<String>,
-    },
-    /// Write one object's grid (.ply, .obj, .binvox), one view's depth (.png), or a grasp of
-    /// `grasp.eval` for a robot (.json) or to look at with its object (.obj, .ply).
-    Export {
-        pipeline: PathBuf,
-        stage: String,
-        #[arg(long)]
-        object: String,
-        #[arg(long)]
-        view: Option<u32>,
-        /// A grasp's task (with a `grasp.eval` stage).
-        #[arg(long)]
-        task: Option<String>,
-        /// A grasp's method (with a `grasp.eval` stage).
-        #[arg(long)]
-        method: Option<String>,
-        #[arg(long)]
-        variant: Option<String>,
-        #[arg(long)]
-        output: Option<String>,
-        #[arg(long)]
-        out: PathBuf,
-    },
-    /// Remove cached files that no recorded run references.
-    Gc {
-        #[arg(long)]
-        dry_run: bool,
-        /// Keep the results of the last N runs of each pipeline variant (default: the
-        /// latest only).
-        #[arg(long, default_value_t = 1, value_name = "N")]
-        keep_last: usize,
-    },
-    /// Check every cached file; exit non-zero naming the bad ones.
-    Verify {
-        /// Remove the bad files (and the manifests that need them) so the next run
-        /// recomputes those stages.
-        #[arg(long)]
-        repair: bool,
-    },
-    /// List stage kinds with their inputs, outputs and default params.
-    Kinds { kind: Option<String> },
-}
+use flags::{Cli, Command, RowFormat};
+use print::{
+    dag, made_by, preview, print_report, print_status, to_csv, to_json_rows, with_output_paths,
+};
 
 /// The `volgrasp` program with the built-in stage kinds.
 pub fn main() -> ExitCode {
@@ -644,30 +469,6 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
     }
 }
 
-/// `status`, or `run --dry-run`, which also adds up what would run.
-fn print_status(report: &Report, json: bool, cache: &Path, dry_run: bool) {
-    if json {
-        let text = serde_json::to_string_pretty(report).expect("reports serialize");
-        outln!("{text}");
-        return;
-    }
-    print_report(report, None);
-    if dry_run {
-        let stale: Vec<_> = report
-            .stages
-            .iter()
-            .filter(|s| s.state == "stale")
-            .collect();
-        outln!(
-            "would run {} of {} stages (about {:.0} s, from their last runs)",
-            stale.len(),
-            report.stages.len(),
-            stale.iter().map(|s| s.seconds).sum::<f64>()
-        );
-    }
-    outln!("(cache {})", cache.display());
-}
-
 /// A pipeline file, checked as a whole (every variant).
 fn load_checked(path: &Path, registry: &Registry) -> Result<PipelineFile, String> {
     let file = PipelineFile::load(path).map_err(|e| e.to_string())?;
@@ -772,7 +573,8 @@ fn run_one(
             if json {
                 outln!(
                     "{}",
-                    serde_json::to_string_pretty(&report).expect("reports serialize")
+                    serde_json::to_string_pretty(&with_output_paths(&report, cache))
+                        .expect("reports serialize")
                 );
             } else {
                 print_report(&report, Some(started.elapsed().as_secs_f64()));
@@ -819,139 +621,12 @@ fn run_error(e: RunError) -> String {
     }
 }
 
-fn print_report(report: &Report, wall: Option<f64>) {
-    let width = report
-        .stages
-        .iter()
-        .map(|s| s.name.len())
-        .max()
-        .unwrap_or(5)
-        .max(5);
-    let kind_width = report
-        .stages
-        .iter()
-        .map(|s| s.kind.len())
-        .max()
-        .unwrap_or(4)
-        .max(4);
-    outln!("{} / {}", report.pipeline, report.variant);
-    outln!(
-        "  {:width$}  {:kind_width$}  {:8}  {:>8}  {:8}  reasons",
-        "stage",
-        "kind",
-        "state",
-        "seconds",
-        "key"
-    );
-    for s in &report.stages {
-        let key = s.key.as_deref().map_or("-", |k| &k[..8]);
-        outln!(
-            "  {:width$}  {:kind_width$}  {:8}  {:>8.2}  {:8}  {}",
-            s.name,
-            s.kind,
-            s.state,
-            s.seconds,
-            key,
-            s.reasons.join("; ")
-        );
-    }
-    let executed = report
-        .stages
-        .iter()
-        .filter(|s| s.state == "executed")
-        .count();
-    let cached = report.stages.iter().filter(|s| s.state == "cached").count();
-    if let Some(wall) = wall {
-        outln!("{executed} executed, {cached} cached, {wall:.2} s");
-    }
-    let summaries: Vec<_> = report
-        .stages
-        .iter()
-        .filter(|s| !s.summary.is_empty())
-        .collect();
-    if !summaries.is_empty() {
-        outln!("\nsummary:");
-        for s in summaries {
-            for line in &s.summary {
-                outln!("  {:width$}  {line}", s.name);
-            }
-        }
-    }
-}
-
-fn dag(plan: &Plan, format: DagFormat) -> String {
-    let mut out = String::new();
-    match format {
-        DagFormat::Text => {
-            for s in &plan.stages {
-                let inputs: Vec<String> = s
-                    .inputs
-                    .iter()
-                    .map(|(slot, from, output)| {
-                        format!("{slot} ← {}.{output}", plan.stages[*from].name)
-                    })
-                    .collect();
-                let inputs = if inputs.is_empty() {
-                    String::new()
-                } else {
-                    format!("  [{}]", inputs.join(", "))
-                };
-                out += &format!("{} ({}){inputs}\n", s.name, s.kind);
-            }
-        }
-        DagFormat::Dot => {
-            out += &format!(
-                "digraph \"{}\" {{\n  rankdir=LR;\n  node [shape=box];\n",
-                plan.pipeline
-            );
-            for s in &plan.stages {
-                out += &format!("  \"{}\" [label=\"{}\\n({})\"];\n", s.name, s.name, s.kind);
-            }
-            for s in &plan.stages {
-                for (slot, from, output) in &s.inputs {
-                    out += &format!(
-                        "  \"{}\" -> \"{}\" [label=\"{output} → {slot}\"];\n",
-                        plan.stages[*from].name, s.name
-                    );
-                }
-            }
-            out += "}\n";
-        }
-    }
-    out
-}
-
 /// One output of a cached stage, and the manifest that produced it.
 struct StageOutput {
     table: RecordBatch,
     path: PathBuf,
     name: String,
     manifest: crate::cache::Manifest,
-}
-
-/// How and where a stage's outputs were computed, in one line.
-fn made_by(manifest: &crate::cache::Manifest) -> String {
-    let p = &manifest.provenance;
-    let known = |s: &str, unknown: &str| -> String {
-        if s.is_empty() {
-            unknown.to_string()
-        } else {
-            s.to_string()
-        }
-    };
-    let mut line = format!(
-        "computed in {:.2} s by volgrasp {} on {}",
-        manifest.seconds,
-        known(&p.volgrasp_version, "(unknown version)"),
-        known(&p.host, "an unknown host")
-    );
-    if let Some(revision) = &p.git_revision {
-        line += &format!(", revision {}", &revision[..revision.len().min(12)]);
-    }
-    if let Some(backend) = &manifest.backend {
-        line += &format!(", backend {backend}");
-    }
-    line
 }
 
 fn output_table(
@@ -997,147 +672,4 @@ fn output_table(
         name,
         manifest,
     })
-}
-
-/// One cell for people: binary columns as their size, long lists as their length and head.
-fn cell(array: &Arc<dyn Array>, row: usize) -> String {
-    use arrow_array::cast::AsArray;
-    use arrow_schema::DataType;
-    match array.data_type() {
-        DataType::Binary => format!("<{} bytes>", array.as_binary::<i32>().value(row).len()),
-        DataType::List(_) => {
-            let list = array.as_list::<i32>().value(row);
-            let head: Vec<String> = (0..list.len().min(3)).map(|i| cell(&list, i)).collect();
-            let more = if list.len() > 3 { ", …" } else { "" };
-            format!("[{} values: {}{more}]", list.len(), head.join(", "))
-        }
-        _ => arrow_cast::display::ArrayFormatter::try_new(array.as_ref(), &Default::default())
-            .map_or("?".into(), |f| f.value(row).to_string()),
-    }
-}
-
-fn preview(table: &RecordBatch, rows: usize) -> String {
-    let names: Vec<String> = table
-        .schema()
-        .fields()
-        .iter()
-        .map(|f| f.name().clone())
-        .collect();
-    let shown = rows.min(table.num_rows());
-    let cells: Vec<Vec<String>> = (0..shown)
-        .map(|r| {
-            table
-                .columns()
-                .iter()
-                .map(|c| truncate(&cell(c, r), 40))
-                .collect()
-        })
-        .collect();
-    let widths: Vec<usize> = (0..names.len())
-        .map(|c| {
-            cells
-                .iter()
-                .map(|r| r[c].chars().count())
-                .chain([names[c].len()])
-                .max()
-                .unwrap_or(0)
-        })
-        .collect();
-    let line = |values: &[String]| {
-        values
-            .iter()
-            .zip(&widths)
-            .map(|(v, w)| format!("{v:w$}"))
-            .collect::<Vec<_>>()
-            .join(" | ")
-            + "\n"
-    };
-    let mut out = format!("first {shown} rows:\n");
-    out += &line(&names);
-    for r in &cells {
-        out += &line(r);
-    }
-    out
-}
-
-fn truncate(s: &str, n: usize) -> String {
-    if s.chars().count() <= n {
-        s.to_string()
-    } else {
-        s.chars().take(n - 1).collect::<String>() + "…"
-    }
-}
-
-/// A cell as JSON: numbers, strings and booleans as themselves, lists in full, binary as
-/// its size.
-fn json_cell(array: &Arc<dyn Array>, row: usize) -> serde_json::Value {
-    use arrow_array::cast::AsArray;
-    use arrow_array::types::*;
-    use arrow_schema::DataType;
-    use serde_json::Value;
-    if array.is_null(row) {
-        return Value::Null;
-    }
-    match array.data_type() {
-        DataType::Utf8 => Value::from(array.as_string::<i32>().value(row)),
-        DataType::Boolean => Value::from(array.as_boolean().value(row)),
-        DataType::UInt32 => Value::from(array.as_primitive::<UInt32Type>().value(row)),
-        DataType::UInt64 => Value::from(array.as_primitive::<UInt64Type>().value(row)),
-        DataType::Int32 => Value::from(array.as_primitive::<Int32Type>().value(row)),
-        DataType::Int64 => Value::from(array.as_primitive::<Int64Type>().value(row)),
-        DataType::Float32 => Value::from(array.as_primitive::<Float32Type>().value(row) as f64),
-        DataType::Float64 => Value::from(array.as_primitive::<Float64Type>().value(row)),
-        DataType::Binary => {
-            serde_json::json!({ "bytes": array.as_binary::<i32>().value(row).len() })
-        }
-        DataType::List(_) => {
-            let list = array.as_list::<i32>().value(row);
-            Value::Array((0..list.len()).map(|i| json_cell(&list, i)).collect())
-        }
-        _ => Value::from(cell(array, row)),
-    }
-}
-
-fn to_json_rows(table: &RecordBatch) -> Vec<serde_json::Map<String, serde_json::Value>> {
-    let schema = table.schema();
-    (0..table.num_rows())
-        .map(|r| {
-            schema
-                .fields()
-                .iter()
-                .zip(table.columns())
-                .map(|(f, c)| (f.name().clone(), json_cell(c, r)))
-                .collect()
-        })
-        .collect()
-}
-
-fn to_csv(table: &RecordBatch) -> String {
-    let quote = |s: &str| {
-        if s.contains([',', '"', '\n']) {
-            format!("\"{}\"", s.replace('"', "\"\""))
-        } else {
-            s.to_string()
-        }
-    };
-    let mut out = table
-        .schema()
-        .fields()
-        .iter()
-        .map(|f| quote(f.name()))
-        .collect::<Vec<_>>()
-        .join(",")
-        + "\n";
-    for r in 0..table.num_rows() {
-        let row: Vec<String> = table
-            .columns()
-            .iter()
-            .map(|c| match json_cell(c, r) {
-                serde_json::Value::String(s) => quote(&s),
-                v => quote(&v.to_string()),
-            })
-            .collect();
-        out += &(row.join(",") + "\n");
-    }
-    out
 }

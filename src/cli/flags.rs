@@ -1,0 +1,188 @@
+//! The command line's definitions: commands, their arguments and formats (clap).
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Parser)]
+#[command(
+    name = "volgrasp",
+    version,
+    about = "Declarative pipelines from partial depth views to solid volumes and task-oriented grasps"
+)]
+pub(super) struct Cli {
+    /// Cache folder (default ./cache).
+    #[arg(long, global = true, env = "VOLGRASP_CACHE", default_value = "cache")]
+    pub(super) cache: PathBuf,
+    /// Set a param for this command only (repeatable), after the variant's: the run is
+    /// recorded as a variant of its own, `VARIANT+HASH`, and `compare` shows it.
+    #[arg(
+        short = 's',
+        long = "set",
+        global = true,
+        value_name = "STAGE.PARAM=VALUE"
+    )]
+    pub(super) set: Vec<String>,
+    #[command(subcommand)]
+    pub(super) command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub(super) enum DagFormat {
+    Text,
+    Dot,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub(super) enum RowFormat {
+    Table,
+    Csv,
+    Json,
+}
+
+#[derive(Subcommand)]
+pub(super) enum Command {
+    /// Run a pipeline (or one variant), skipping stages whose outputs are cached.
+    Run {
+        pipeline: PathBuf,
+        /// Run only these stages and the stages they need (default: all).
+        stages: Vec<String>,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Compute this stage again although it is cached (repeat for more); stages below
+        /// it rerun only if its outputs come out different.
+        #[arg(long)]
+        force: Vec<String>,
+        /// Say what would run, and how long each took last time, without running.
+        #[arg(long)]
+        dry_run: bool,
+        /// Stages run at once (default: the number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Print one JSON document instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Variants side by side: the params that differ and each stage's headline numbers,
+    /// from the cache (nothing runs).
+    Compare {
+        pipeline: PathBuf,
+        /// The variants to compare, in this order (`base` is the base pipeline; default:
+        /// the base and every variant).
+        #[arg(long)]
+        variant: Vec<String>,
+        #[arg(long, value_enum, default_value = "text")]
+        format: crate::compare::Format,
+    },
+    /// What differs between two variants: params and headline numbers.
+    Diff {
+        pipeline: PathBuf,
+        a: String,
+        b: String,
+        #[arg(long, value_enum, default_value = "text")]
+        format: crate::compare::Format,
+    },
+    /// Write an HTML report of a variant's results (charts, pictures, tables) from the
+    /// cache; nothing runs. `run` writes it too.
+    Report {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Folder to write it in (default: reports/PIPELINE/VARIANT in the cache).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Run the base pipeline and every variant, computing shared stages once.
+    Sweep {
+        pipeline: PathBuf,
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Say per stage whether it is fresh or stale, and why.
+    Status {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Validate a pipeline file (every variant included) without running anything.
+    Check { pipeline: PathBuf },
+    /// Print the stage graph.
+    Dag {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long, value_enum, default_value = "text")]
+        format: DagFormat,
+    },
+    /// Print a stage output's schema, rows and file.
+    Show {
+        pipeline: PathBuf,
+        stage: String,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Which output (default: the stage's main output).
+        #[arg(long)]
+        output: Option<String>,
+        /// table: a preview; csv and json: every row, for scripts.
+        #[arg(long, value_enum, default_value = "table")]
+        format: RowFormat,
+        /// Rows in the table preview.
+        #[arg(long, default_value_t = 5)]
+        rows: usize,
+    },
+    /// Print where a stage's output file is, for scripts (Arrow IPC; fails if stale).
+    /// Without a stage: every fresh output as `stage.output<TAB>path`.
+    Path {
+        pipeline: PathBuf,
+        stage: Option<String>,
+        #[arg(long)]
+        variant: Option<String>,
+        /// Which output (default: the stage's main output).
+        #[arg(long)]
+        output: Option<String>,
+    },
+    /// Write one object's grid (.ply, .obj, .binvox), one view's depth (.png), or a grasp of
+    /// `grasp.eval` for a robot (.json) or to look at with its object (.obj, .ply).
+    Export {
+        pipeline: PathBuf,
+        stage: String,
+        #[arg(long)]
+        object: String,
+        #[arg(long)]
+        view: Option<u32>,
+        /// A grasp's task (with a `grasp.eval` stage).
+        #[arg(long)]
+        task: Option<String>,
+        /// A grasp's method (with a `grasp.eval` stage).
+        #[arg(long)]
+        method: Option<String>,
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long)]
+        output: Option<String>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Remove cached files that no recorded run references.
+    Gc {
+        #[arg(long)]
+        dry_run: bool,
+        /// Keep the results of the last N runs of each pipeline variant (default: the
+        /// latest only).
+        #[arg(long, default_value_t = 1, value_name = "N")]
+        keep_last: usize,
+    },
+    /// Check every cached file; exit non-zero naming the bad ones.
+    Verify {
+        /// Remove the bad files (and the manifests that need them) so the next run
+        /// recomputes those stages.
+        #[arg(long)]
+        repair: bool,
+    },
+    /// List stage kinds with their inputs, outputs and default params.
+    Kinds { kind: Option<String> },
+}
