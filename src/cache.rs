@@ -526,7 +526,8 @@ impl Cache {
         let path = self.run_path(&record.pipeline, &record.file, &record.variant);
         // The record it replaces goes to the variant's history, which `gc --keep-last`
         // keeps results of.
-        if let Ok(old) = fs::read(&path) {
+        // A damaged record is not worth keeping: it would only fail `verify`.
+        if let Some(old) = fs::read(&path).ok().filter(|b| parse_run(b).is_ok()) {
             let nanos = std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_nanos());
@@ -768,6 +769,11 @@ impl Cache {
                 .map_err(|e| e.to_string())
                 .and_then(|b| parse_run(&b))
             {
+                // An earlier run's record is only history: a damaged one goes with repair.
+                Err(_) if repair && is_history(path) => {
+                    fs::remove_file(path).map_err(io_err(path))?;
+                    report.repaired.push(path.clone());
+                }
                 Err(why) => report
                     .bad
                     .push(format!("{}: run record {why}", path.display())),
