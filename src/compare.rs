@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use arrow_array::{Array, Float64Array, RecordBatch};
 use arrow_cast::display::ArrayFormatter;
 
-use crate::cache::Cache;
+use crate::cache::{Cache, Manifest};
 use crate::pipeline::{Plan, shown};
 use crate::run;
 
@@ -34,25 +34,88 @@ pub struct Comparison {
     pub rows: Vec<Row>,
 }
 
+/// One column of a comparison: per stage, its params and its result if any.
+pub struct Column {
+    pub label: String,
+    stages: Vec<ColumnStage>,
+}
+
+struct ColumnStage {
+    name: String,
+    params: serde_json::Value,
+    headlines: &'static [volgrasp_api::Headline],
+    result: Option<Manifest>,
+}
+
+impl Column {
+    /// A variant as the file says now, with the results the cache holds for it.
+    pub fn current(plan: &Plan, cache: &Cache) -> Column {
+        let (_, manifests) = run::inspect(plan, cache);
+        Column {
+            label: plan.display_name(),
+            stages: (plan.stages.iter().zip(manifests))
+                .map(|(s, result)| ColumnStage {
+                    name: s.name.clone(),
+                    params: s.params.clone(),
+                    headlines: s.stage.headlines(),
+                    result,
+                })
+                .collect(),
+        }
+    }
+
+    /// A variant as it last ran: the params and results its run record names, whatever
+    /// the file says since. `None` before its first run.
+    pub fn recorded(plan: &Plan, cache: &Cache) -> Option<Column> {
+        let record = cache.read_run(
+            &plan.pipeline,
+            &run::record_file(plan),
+            plan.variant_label(),
+        )?;
+        let stages = (plan.stages.iter())
+            .filter_map(|s| {
+                let (_, key) = record.stages.iter().find(|(name, _)| *name == s.name)?;
+                let manifest = cache.manifest(key)?;
+                Some(ColumnStage {
+                    name: s.name.clone(),
+                    params: manifest.params.clone(),
+                    headlines: s.stage.headlines(),
+                    result: cache.outputs_present(&manifest).then_some(manifest),
+                })
+            })
+            .collect();
+        Some(Column {
+            label: format!("{} (last run)", plan.display_name()),
+            stages,
+        })
+    }
+}
+
 /// The params that differ between `plans` and every headline number of each.
 pub fn compare(plans: &[Plan], cache: &Cache) -> Comparison {
-    let variants = plans.iter().map(Plan::display_name).collect();
-    let mut rows = param_rows(plans);
+    let columns: Vec<Column> = plans.iter().map(|p| Column::current(p, cache)).collect();
+    compare_columns(&columns, cache)
+}
+
+/// The params that differ between `columns` and every headline number of each.
+pub fn compare_columns(columns: &[Column], cache: &Cache) -> Comparison {
+    let variants = columns.iter().map(|c| c.label.clone()).collect();
+    let mut rows = param_rows(columns);
     let mut metrics: Vec<(String, BTreeMap<usize, String>)> = Vec::new();
-    for (column, plan) in plans.iter().enumerate() {
-        for (name, value) in headline_numbers(plan, cache) {
+    for (index, column) in columns.iter().enumerate() {
+        for (name, value) in headline_numbers(column, cache) {
             match metrics.iter_mut().find(|(n, _)| *n == name) {
                 Some((_, cells)) => {
-                    cells.insert(column, value);
+                    cells.insert(index, value);
                 }
-                None => metrics.push((name, BTreeMap::from([(column, value)]))),
+                None => metrics.push((name, BTreeMap::from([(index, value)]))),
             }
         }
     }
     rows.extend(metrics.into_iter().map(|(name, mut cells)| Row {
         kind: RowKind::Metric,
         name,
-        values: (0..plans.len()).map(|c| cells.remove(&c)).collect(),
+        values: (0..columns.len()).map(|c| cells.remove(&c)).collect(),
     }));
     Comparison { variants, rows }
 }
@@ -148,19 +211,20 @@ pub enum Format {
     Md,
 }
 
-/// `stage.param` rows where the variants' resolved params are not all equal.
-fn param_rows(plans: &[Plan]) -> Vec<Row> {
+/// `stage.param` rows where the columns' params are not all equal.
+fn param_rows(columns: &[Column]) -> Vec<Row> {
     let mut names: Vec<String> = Vec::new();
     let mut cells: BTreeMap<String, Vec<Option<String>>> = BTreeMap::new();
-    for (column, plan) in plans.iter().enumerate() {
-        for stage in &plan.stages {
+    for (index, column) in columns.iter().enumerate() {
+        for stage in &column.stages {
             for (param, value) in stage.params.as_object().into_iter().flatten() {
                 let name = format!("{}.{param}", stage.name);
                 if !cells.contains_key(&name) {
                     names.push(name.clone());
                 }
-                cells.entry(name).or_insert_with(|| vec![None; plans.len()])[column] =
-                    Some(shown(value));
+                cells
+                    .entry(name)
+                    .or_insert_with(|| vec![None; columns.len()])[index] = Some(shown(value));
             }
         }
     }
@@ -177,19 +241,14 @@ fn param_rows(plans: &[Plan]) -> Vec<Row> {
         .collect()
 }
 
-/// (row name, value) of every headline number of the stages of `plan` whose results are
-/// in the cache.
-fn headline_numbers(plan: &Plan, cache: &Cache) -> Vec<(String, String)> {
+/// (row name, value) of every headline number of the column's stages with results.
+fn headline_numbers(column: &Column, cache: &Cache) -> Vec<(String, String)> {
     let mut out = Vec::new();
-    for stage in &plan.stages {
-        let headlines = stage.stage.headlines();
-        if headlines.is_empty() {
-            continue;
-        }
-        let Ok(manifest) = run::fresh_manifest(plan, cache, &stage.name) else {
+    for stage in &column.stages {
+        let Some(manifest) = &stage.result else {
             continue;
         };
-        for h in headlines {
+        for h in stage.headlines {
             let Some(table) = manifest
                 .outputs
                 .get(h.output)

@@ -432,3 +432,20 @@ fn path_names_a_fresh_output_file_for_scripts_and_refuses_a_stale_one() {
         wrong.stderr
     );
 }
+
+#[test]
+fn diff_with_one_variant_compares_its_last_run_with_the_file_now() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    let never = p.run(&["diff", "p.toml", "base"]);
+    assert!(never.stderr.contains("has not run yet"), "{}", never.stderr);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let same = p.run(&["diff", "p.toml", "base"]);
+    assert!(same.stdout.contains("no params or headline numbers differ"), "{}", same.stdout);
+    p.write("p.toml", &SMALL.replace("views = 2", "views = 4"));
+    let csv = p.run(&["diff", "p.toml", "base", "--format", "csv"]);
+    assert_eq!(csv.code, 0, "{}", csv.stderr);
+    let lines: Vec<&str> = csv.stdout.lines().collect();
+    assert_eq!(lines[0], "kind,name,base (last run),base", "{}", csv.stdout);
+    assert!(lines.contains(&"param,scans.views,2,4"), "{}", csv.stdout);
+}

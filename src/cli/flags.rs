@@ -74,11 +74,13 @@ pub(super) enum Command {
         #[arg(long, value_enum, default_value = "text")]
         format: crate::compare::Format,
     },
-    /// What differs between two variants: params and headline numbers.
+    /// What differs between two variants, or between a variant's last run and the file
+    /// now: params and headline numbers.
     Diff {
         pipeline: PathBuf,
         a: String,
-        b: String,
+        /// Without it: variant A as it last ran against A as the file says now.
+        b: Option<String>,
         #[arg(long, value_enum, default_value = "text")]
         format: crate::compare::Format,
     },

@@ -10,6 +10,7 @@ use arrow_array::RecordBatch;
 use clap::Parser;
 
 use crate::cache::Cache;
+use crate::compare::{Column, compare_columns};
 use crate::output::{errln, out, outln};
 use crate::pipeline::{PipelineFile, Plan, Settings};
 use crate::progress::Reporter;
@@ -149,7 +150,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let (file, cache) = (
                 load_checked(&pipeline, registry)?,
-                open_existing_cache(&cli.cache)?,
+                open_read_only_cache(&cli.cache)?,
             );
             let plans = if variant.is_empty() {
                 every_plan(&file, registry, &cache)?
@@ -167,10 +168,24 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let (file, cache) = (
                 load_checked(&pipeline, registry)?,
-                open_existing_cache(&cli.cache)?,
+                open_read_only_cache(&cli.cache)?,
             );
-            let plans = plans_of(&file, registry, &[a, b], &settings)?;
-            let differences = crate::compare::compare(&plans, &cache).differences();
+            let comparison = match b {
+                Some(b) => {
+                    crate::compare::compare(&plans_of(&file, registry, &[a, b], &settings)?, &cache)
+                }
+                None => {
+                    let plan = &plans_of(&file, registry, &[a], &settings)?[0];
+                    let last = Column::recorded(plan, &cache).ok_or_else(|| {
+                        format!(
+                            "error: `{}` has not run yet: nothing to compare the file with",
+                            plan.display_name()
+                        )
+                    })?;
+                    compare_columns(&[last, Column::current(plan, &cache)], &cache)
+                }
+            };
+            let differences = comparison.differences();
             if differences.rows.is_empty() && format == crate::compare::Format::Text {
                 outln!("no params or headline numbers differ");
             } else {
