@@ -1,8 +1,10 @@
 """Open3D on the inputs that `cargo bench -p volgrasp-geometry` wrote: the same 50k-triangle
-mesh, camera and grid. Single thread, median of 21 runs. Also checks agreement.
+mesh, camera and grid. Single thread, median of 21 runs. Also checks agreement. Solid
+voxels two ways: `compute_occupancy` (the call a user makes) and the column algorithm
+volgrasp uses, written on Open3D's `list_intersections` (the same work).
 
     apt-get install libusb-1.0-0   # Open3D's wheel links it
-    bench/.venv/bin/pip install open3d numpy
+    bench/.venv/bin/pip install open3d==0.19.0 numpy==2.4.6
     cargo bench -p volgrasp-geometry && bench/.venv/bin/python bench/geometry_open3d.py
 """
 import json, pathlib, statistics, time
@@ -45,3 +47,34 @@ occ_ms = median_ms(lambda: scene.compute_occupancy(centres, nthreads=1))
 occ = scene.compute_occupancy(centres, nthreads=1).numpy().astype(bool)
 ours_grid = np.unpackbits(np.fromfile(d / "grid.bits", dtype=np.uint8), bitorder="little")[: m**3].astype(bool)
 print(f"open3d compute_occupancy 64^3:       {occ_ms:7.2f} ms; {occ.sum()} voxels vs volgrasp {ours_grid.sum()}, {np.count_nonzero(occ != ours_grid)} differ")
+
+# The same column algorithm as volgrasp on Open3D's own ray queries: one ray up each
+# column of voxel centres, every crossing listed, a centre inside where an odd number of
+# crossings lie below it (parity; volgrasp counts the winding number, which agrees on
+# closed meshes like this one).
+xs, ys = np.meshgrid(np.arange(m), np.arange(m), indexing="xy")  # column c = x + m * y
+start_z = origin[2] - voxel
+column_rays = np.zeros((m * m, 6), np.float32)
+column_rays[:, 0] = ((xs.ravel() + 0.5) * voxel + origin[0])
+column_rays[:, 1] = ((ys.ravel() + 0.5) * voxel + origin[1])
+column_rays[:, 2] = start_z
+column_rays[:, 5] = 1.0
+column_rays = o3d.core.Tensor(column_rays)
+
+
+def columns():
+    hits = scene.list_intersections(column_rays, nthreads=1)
+    splits = hits["ray_splits"].numpy()
+    t = hits["t_hit"].numpy()
+    column = np.repeat(np.arange(m * m), np.diff(splits))
+    # The first voxel whose centre lies above each crossing.
+    first_above = np.clip(np.ceil((start_z + t - origin[2]) / voxel - 0.5), 0, m).astype(np.int64)
+    counts = np.zeros((m * m, m + 1), np.int32)
+    np.add.at(counts, (column, first_above), 1)
+    inside = np.cumsum(counts[:, :m], axis=1) % 2 == 1  # [column, z]
+    return inside.reshape(m, m, m).transpose(2, 0, 1).ravel()  # [z, y, x]
+
+
+col_ms = median_ms(columns)
+col = columns()
+print(f"open3d list_intersections, columns:  {col_ms:7.2f} ms; {col.sum()} voxels vs volgrasp {ours_grid.sum()}, {np.count_nonzero(col != ours_grid)} differ")

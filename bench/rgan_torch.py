@@ -2,7 +2,7 @@
 latent 512, hidden 512, LSTM, 32³) in PyTorch on the CPU, timed the same way: one training
 step (generator and discriminator, batch 8, 5 views) and inference per object.
 
-    bench/.venv/bin/pip install torch
+    bench/.venv/bin/pip install torch==2.15.0
     cargo bench -p volgrasp-rgan && bench/.venv/bin/python bench/rgan_torch.py
 """
 import os
