@@ -15,7 +15,7 @@
 //! "scans.views" = 1               # "stage.param" = value
 //! ```
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -336,6 +336,23 @@ fn spans_of(table: &DeTable, key: &str) -> Option<(Span, Span)> {
         .map(|(k, v)| (k.span(), v.span()))
 }
 
+/// Key span, value span and subtable of each entry of `table`, by key: one pass, for the
+/// tables of thousands of stages, where a lookup per key would be quadratic.
+fn by_key<'a, 'i>(
+    table: &'a DeTable<'i>,
+) -> HashMap<&'a str, (Span, Span, Option<&'a DeTable<'i>>)> {
+    table
+        .iter()
+        .map(|(k, v)| {
+            let sub = match v.get_ref() {
+                DeValue::Table(t) => Some(t),
+                _ => None,
+            };
+            (k.get_ref().as_ref(), (k.span(), v.span(), sub))
+        })
+        .collect()
+}
+
 fn subtable<'a, 'i>(table: &'a DeTable<'i>, key: &str) -> Option<&'a DeTable<'i>> {
     table
         .iter()
@@ -478,10 +495,13 @@ impl PipelineFile {
             let toml::Value::Table(values) = values else {
                 unreachable!("[stage] parsed as a table")
             };
+            let entries = by_key(table);
             for (stage_name, value) in values {
-                let (name_span, _) = spans_of(table, stage_name).unwrap_or_default();
-                let (Some(st), toml::Value::Table(fields)) = (subtable(table, stage_name), value)
-                else {
+                let (name_span, _, st) = entries
+                    .get(stage_name.as_str())
+                    .cloned()
+                    .unwrap_or_default();
+                let (Some(st), toml::Value::Table(fields)) = (st, value) else {
                     errors.push(diag(name_span, format!("`stage.{stage_name}` must be a table: write [stage.{stage_name}] and its keys below it")));
                     continue;
                 };
@@ -550,11 +570,13 @@ impl PipelineFile {
         if let (Some(table), Some(toml::Value::Table(values))) =
             (subtable(doc, "variant"), values.get("variant"))
         {
+            let spans = by_key(table);
             for (variant_name, value) in values {
-                let (name_span, _) = spans_of(table, variant_name).unwrap_or_default();
-                let (Some(vt), toml::Value::Table(entries)) =
-                    (subtable(table, variant_name), value)
-                else {
+                let (name_span, _, vt) = spans
+                    .get(variant_name.as_str())
+                    .cloned()
+                    .unwrap_or_default();
+                let (Some(vt), toml::Value::Table(entries)) = (vt, value) else {
                     errors.push(diag(
                         name_span,
                         format!(
@@ -700,9 +722,12 @@ impl PipelineFile {
             }
         };
         let stage_names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
+        let index: HashMap<&str, usize> = (stage_names.iter().enumerate())
+            .map(|(i, name)| (*name, i))
+            .collect();
 
         for o in &overrides {
-            if !stage_names.contains(&o.stage.as_str()) {
+            if !index.contains_key(o.stage.as_str()) {
                 errors.push(
                     at(
                         o,
@@ -862,7 +887,7 @@ impl PipelineFile {
                     );
                     continue;
                 }
-                let Some(from) = self.stages.iter().position(|s| s.name == input.stage) else {
+                let Some(&from) = index.get(input.stage.as_str()) else {
                     errors.push(
                         self.diag(
                             input.span.clone(),

@@ -532,6 +532,17 @@ pub fn run(
     let mut failure: Option<(String, String)> = None;
     let mut cancelled = false;
     let mut interrupted = Vec::new();
+    // Event-driven readiness, linear in the graph: `waiting[d]` counts the inputs of `d`
+    // whose producer is not done; a pending stage with none waiting is in `ready`.
+    let mut dependents: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (i, stage) in plan.stages.iter().enumerate() {
+        for (_, from, _) in &stage.inputs {
+            dependents[*from].push(i);
+        }
+    }
+    let mut waiting: Vec<usize> = plan.stages.iter().map(|s| s.inputs.len()).collect();
+    let mut ready: std::collections::BTreeSet<usize> =
+        (0..n).filter(|&i| waiting[i] == 0).collect();
 
     std::thread::scope(|scope| {
         let (tx, rx) = mpsc::channel::<(usize, Outcome)>();
@@ -541,37 +552,29 @@ pub fn run(
                 cancelled = true;
             }
             if failure.is_none() && !cancelled {
-                for i in 0..n {
-                    if running >= jobs.max(1) {
-                        break;
+                while running < jobs.max(1) {
+                    // The lowest index first: the pipeline's order where there is a choice.
+                    let Some(i) = ready.pop_first() else { break };
+                    status[i] = Status::Running;
+                    running += 1;
+                    let upstream = upstream_of(&plan.stages[i], &manifests);
+                    let found = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                        already_cached(plan, i, &upstream, cache, reporter)
+                    }));
+                    if let Ok(Some(outcome)) = found {
+                        let _ = tx.send((i, outcome));
+                        continue;
                     }
-                    let ready = status[i] == Status::Pending
-                        && plan.stages[i]
-                            .inputs
-                            .iter()
-                            .all(|(_, from, _)| status[*from] == Status::Done);
-                    if ready {
-                        status[i] = Status::Running;
-                        running += 1;
-                        let upstream = upstream_of(&plan.stages[i], &manifests);
-                        let found = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                            already_cached(plan, i, &upstream, cache, reporter)
-                        }));
-                        if let Ok(Some(outcome)) = found {
-                            let _ = tx.send((i, outcome));
-                            continue;
-                        }
-                        let (tx, previous) = (tx.clone(), previous.as_ref());
-                        scope.spawn(move || {
-                            // A panicking stage fails alone: its lock is released as the
-                            // stack unwinds, and the scheduler hears of it like any failure.
-                            let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                                execute(plan, i, &upstream, cache, previous, reporter, cancel)
-                            }))
-                            .unwrap_or_else(|panic| Outcome::Failed(panic_message(&*panic)));
-                            let _ = tx.send((i, outcome));
-                        });
-                    }
+                    let (tx, previous) = (tx.clone(), previous.as_ref());
+                    scope.spawn(move || {
+                        // A panicking stage fails alone: its lock is released as the
+                        // stack unwinds, and the scheduler hears of it like any failure.
+                        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                            execute(plan, i, &upstream, cache, previous, reporter, cancel)
+                        }))
+                        .unwrap_or_else(|panic| Outcome::Failed(panic_message(&*panic)));
+                        let _ = tx.send((i, outcome));
+                    });
                 }
             }
             if running == 0 {
@@ -584,6 +587,12 @@ pub fn run(
                     manifests[i] = Some(*m);
                     reports[i] = Some(r);
                     status[i] = Status::Done;
+                    for &d in &dependents[i] {
+                        waiting[d] -= 1;
+                        if waiting[d] == 0 && status[d] == Status::Pending {
+                            ready.insert(d);
+                        }
+                    }
                 }
                 Outcome::CorruptInput { upstream, message } => {
                     reporter.line(&format!("warning: [{}] {message}", plan.stages[i].name));
@@ -596,6 +605,15 @@ pub fn run(
                         if status[upstream] == Status::Done {
                             status[upstream] = Status::Pending;
                             manifests[upstream] = None;
+                            for &d in &dependents[upstream] {
+                                waiting[d] += 1;
+                            }
+                            if waiting[upstream] == 0 {
+                                ready.insert(upstream);
+                            }
+                        }
+                        if waiting[i] == 0 {
+                            ready.insert(i);
                         }
                     }
                 }

@@ -441,7 +441,11 @@ fn diff_with_one_variant_compares_its_last_run_with_the_file_now() {
     assert!(never.stderr.contains("has not run yet"), "{}", never.stderr);
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
     let same = p.run(&["diff", "p.toml", "base"]);
-    assert!(same.stdout.contains("no params or headline numbers differ"), "{}", same.stdout);
+    assert!(
+        same.stdout.contains("no params or headline numbers differ"),
+        "{}",
+        same.stdout
+    );
     p.write("p.toml", &SMALL.replace("views = 2", "views = 4"));
     let csv = p.run(&["diff", "p.toml", "base", "--format", "csv"]);
     assert_eq!(csv.code, 0, "{}", csv.stderr);
