@@ -363,6 +363,23 @@ impl Cache {
             .join(safe(variant))
     }
 
+    /// What the stage that computed `key` said while it ran (`show --log`).
+    pub fn read_log(&self, key: &str) -> Option<String> {
+        is_hash(key).then(|| fs::read_to_string(self.log_path(key)).ok())?
+    }
+
+    pub fn write_log(&self, key: &str, text: &str) -> Result<(), CacheError> {
+        self.write_atomic(&self.log_path(key), text.as_bytes())
+    }
+
+    fn log_path(&self, key: &str) -> PathBuf {
+        debug_assert!(is_hash(key), "log name {key:?} is not a hash");
+        self.root
+            .join("logs")
+            .join(&key[..2])
+            .join(format!("{key}.log"))
+    }
+
     /// The folder where the stage computing `key` keeps checkpoints across interrupted runs.
     pub fn checkpoint_dir(&self, key: &str) -> PathBuf {
         self.root.join("checkpoints").join(key)
@@ -684,6 +701,12 @@ impl Cache {
         }
         report.other.extend(self.files_under("tmp"));
         report.other.extend(self.files_under("locks"));
+        report
+            .other
+            .extend(self.files_under("logs").into_iter().filter(|path| {
+                let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+                !keys.contains(key)
+            }));
         report.forgotten_runs = forgotten.len();
         report
             .other

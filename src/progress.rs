@@ -45,6 +45,8 @@ impl Reporter {
             bar: Mutex::new(None),
             plain: Mutex::new(None),
             warnings: Mutex::new(Vec::new()),
+            log: Mutex::new(Vec::new()),
+            started: Instant::now(),
         }
     }
 }
@@ -63,6 +65,9 @@ pub struct StageProgress<'r> {
     bar: Mutex<Option<ProgressBar>>,
     plain: Mutex<Option<Plain>>,
     warnings: Mutex<Vec<String>>,
+    /// Everything the stage said, each line with the seconds since it started.
+    log: Mutex<Vec<String>>,
+    started: Instant,
 }
 
 impl StageProgress<'_> {
@@ -73,6 +78,16 @@ impl StageProgress<'_> {
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .clone()
+    }
+
+    /// Every note, warning and phase the stage reported, timed: kept beside its result.
+    pub fn log(&self) -> Vec<String> {
+        self.log.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    fn record(&self, line: String) {
+        let at = self.started.elapsed().as_secs_f64();
+        (self.log.lock().unwrap_or_else(|e| e.into_inner())).push(format!("{at:9.2} s  {line}"));
     }
 }
 
@@ -86,6 +101,7 @@ fn eta(done: u64, total: u64, elapsed: Duration) -> String {
 
 impl ProgressSink for StageProgress<'_> {
     fn start(&self, unit: &str, total: u64) {
+        self.record(format!("{total} {unit} to go"));
         if let Some(multi) = &self.reporter.multi {
             let bar = multi.add(ProgressBar::new(total));
             bar.set_style(
@@ -141,10 +157,12 @@ impl ProgressSink for StageProgress<'_> {
     }
 
     fn note(&self, message: &str) {
+        self.record(message.to_string());
         self.reporter.line(&format!("[{}] {message}", self.name));
     }
 
     fn warn(&self, message: &str) {
+        self.record(format!("warning: {message}"));
         self.warnings
             .lock()
             .unwrap_or_else(|e| e.into_inner())

@@ -400,7 +400,7 @@ fn execute(
         Ok(o) => o,
         Err(error) => return Outcome::Interrupted { key, error },
     };
-    let warnings = sink.warnings();
+    let (warnings, log) = (sink.warnings(), sink.log());
     drop(sink);
     let seconds = started.elapsed().as_secs_f64();
     let declared: Vec<&str> = stage.stage.outputs().iter().map(|s| s.name).collect();
@@ -438,6 +438,9 @@ fn execute(
         seconds,
         provenance: crate::cache::Provenance::now(&plan.base_dir),
     };
+    // The log first: a manifest never names a result whose log is still to come. It is
+    // informational, so failing to write it fails nothing.
+    let _ = cache.write_log(&key, &stage_log(stage, &manifest, &log));
     if let Err(e) = cache.write_manifest(&manifest) {
         return Outcome::Failed(e.to_string());
     }
@@ -446,6 +449,27 @@ fn execute(
     reporter.line(&format!("[{}] done in {seconds:.2} s", stage.name));
     let r = StageReport::of(stage, &key, "executed", &manifest, why);
     Outcome::Done(Box::new(manifest), r)
+}
+
+/// The log kept beside a result: what ran, what it said, what it made.
+fn stage_log(stage: &PlannedStage, manifest: &Manifest, lines: &[String]) -> String {
+    let mut out = format!(
+        "stage `{}` (kind `{}`, version {}), key {}\nparams {}\n",
+        stage.name,
+        stage.kind,
+        manifest.version,
+        manifest.key,
+        crate::pipeline::shown(&manifest.params)
+    );
+    for line in lines {
+        out += line;
+        out += "\n";
+    }
+    out += &format!("{:9.2} s  done\n", manifest.seconds);
+    for line in &manifest.summary {
+        out += &format!("summary: {line}\n");
+    }
+    out
 }
 
 /// What a stage found in the cache reports, saying its stored warnings again, briefly.

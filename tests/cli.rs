@@ -453,3 +453,23 @@ fn diff_with_one_variant_compares_its_last_run_with_the_file_now() {
     assert_eq!(lines[0], "kind,name,base (last run),base", "{}", csv.stdout);
     assert!(lines.contains(&"param,scans.views,2,4"), "{}", csv.stdout);
 }
+
+#[test]
+fn show_log_prints_what_a_stage_said_while_it_ran_and_gc_keeps_it_with_the_result() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    let log = p.run(&["show", "p.toml", "scans", "--log"]);
+    assert_eq!(log.code, 0, "{}", log.stderr);
+    for text in [
+        "stage `scans` (kind `scans`",
+        "params {",
+        " s  done",
+        "summary: 12 views",
+    ] {
+        assert!(log.stdout.contains(text), "{text}: {}", log.stdout);
+    }
+    assert_eq!(p.run(&["gc"]).code, 0);
+    let kept = p.run(&["show", "p.toml", "scans", "--log"]);
+    assert_eq!(kept.stdout, log.stdout);
+}

@@ -135,6 +135,9 @@ pub(super) enum Command {
         /// Rows in the table preview.
         #[arg(long, default_value_t = 5)]
         rows: usize,
+        /// Print what the stage said while it computed this result, instead of its rows.
+        #[arg(long)]
+        log: bool,
     },
     /// Print where a stage's output file is, for scripts (Arrow IPC; fails if stale).
     /// Without a stage: every fresh output as `stage.output<TAB>path`.

@@ -285,9 +285,18 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             output,
             format,
             rows,
+            log,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache)?;
+            if log {
+                let StageOutput { manifest, .. } = output_table(&plan, &cache, &stage, None)?;
+                let text = cache.read_log(&manifest.key).ok_or_else(|| {
+                    format!("error: no log is kept for this result of `{stage}` (it was computed by an earlier release)")
+                })?;
+                out!("{text}");
+                return Ok(ExitCode::SUCCESS);
+            }
             let StageOutput {
                 table,
                 path,
