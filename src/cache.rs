@@ -261,7 +261,15 @@ impl Cache {
         if !is_cache(root) {
             return Err(not_a_cache(root));
         }
-        for dir in ["artifacts", "stages", "runs", "locks", "tmp", "checkpoints", "logs"] {
+        for dir in [
+            "artifacts",
+            "stages",
+            "runs",
+            "locks",
+            "tmp",
+            "checkpoints",
+            "logs",
+        ] {
             let path = root.join(dir);
             if fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()) {
                 return Err(CacheError::NotACache(format!(

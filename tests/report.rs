@@ -3,73 +3,12 @@
 
 mod common;
 
-use common::Project;
+use common::{Project, RECONSTRUCTION};
 
 fn scored() -> String {
-    r#"
-[pipeline]
-name = "small"
-seed = 3
-
-[stage.objects]
-kind = "objects"
-per_category = 3
-segments = 12
-
-[stage.scans]
-kind = "scans"
-in = { objects = "objects" }
-views = 2
-resolution = [48, 48]
-elevation_deg = 25.0
-
-[stage.voxels]
-kind = "voxels"
-in = { objects = "objects" }
-
-[stage.partials]
-kind = "partials"
-in = { scans = "scans", voxels = "voxels" }
-
-[stage.split]
-kind = "split"
-in = { objects = "objects" }
-test_fraction = 0.34
-validation_fraction = 0.5
-
-[stage.partial_input]
-kind = "partial_input"
-in = { partials = "partials", split = "split" }
-views = [1, 2]
-
-[stage.space_carving]
-kind = "space_carving"
-in = { scans = "scans", voxels = "voxels", split = "split" }
-views = [1, 2]
-
-[stage.train]
-kind = "rgan.train"
-in = { partials = "partials", targets = "voxels", split = "split" }
-width = 2
-latent = 16
-hidden = 16
-epochs = 3
-max_views = 2
-
-[stage.rgan]
-kind = "reconstruct"
-in = { model = "train.model", partials = "partials", targets = "voxels", split = "split" }
-views = [1, 2]
-
-[stage.metrics]
-kind = "metrics"
-in = { reconstructions = ["rgan", "partial_input", "space_carving"], truth = "voxels" }
-table_views = 2
-
-[variant.one_epoch]
-"train.epochs" = 1
-"#
-    .to_string()
+    format!(
+        "[pipeline]\nname = \"small\"\nseed = 3\n{RECONSTRUCTION}\n[variant.one_epoch]\n\"train.epochs\" = 1\n"
+    )
 }
 
 /// A project whose pipeline ran, and its report's folder.
@@ -109,7 +48,7 @@ fn run_writes_a_report_with_every_figure_and_its_tables() {
             .lines()
             .filter(|l| l.starts_with("reconstruction"))
             .count(),
-        3,
+        2,
         "{curve}"
     );
     let by_views = std::fs::read_to_string(dir.join("figures/metrics-1.csv")).unwrap();
@@ -123,7 +62,7 @@ fn run_writes_a_report_with_every_figure_and_its_tables() {
     // Pictures of test objects: their truth and each method's reconstruction.
     assert!(html.contains("ground truth, "), "no truth pictured");
     assert!(
-        html.contains("space_carving, 2 views: IoU"),
+        html.contains("space_carving, 4 views: IoU"),
         "no reconstruction pictured"
     );
     assert!(html.matches("data:image/png;base64,").count() >= 4);

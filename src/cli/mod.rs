@@ -139,7 +139,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 cache.root().display()
             );
             for (stage, why) in &written.failed {
-                errln!("warning: stage `{stage}` {why}");
+                errln!("warning: stage `{stage}`: could not draw its report: {why}");
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -83,8 +83,11 @@ pub fn page(contents: &Contents, drawn: &[Drawn], stages: &[Vec<String>]) -> Str
             esc(&d.section.stage),
             esc(&d.section.kind)
         );
-        if let Some(note) = &d.section.note {
-            out += &format!("<p class=\"note\">{}</p>\n", esc(note));
+        if let Some(why) = &d.section.failed {
+            out += &format!(
+                "<p class=\"note\">could not draw its report: {}</p>\n",
+                esc(why)
+            );
         }
         if !summary.is_empty() {
             out += &format!("<pre>{}</pre>\n", esc(&summary.join("\n")));

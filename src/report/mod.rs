@@ -23,8 +23,10 @@ pub struct Section {
     pub stage: String,
     pub kind: String,
     pub exhibits: Exhibits,
-    /// Why the stage shows nothing: not run yet, or its report failed.
-    pub note: Option<String>,
+    /// Whether the cache holds fresh results of the stage (else it shows nothing).
+    pub fresh: bool,
+    /// Why the stage's report could not be drawn from its results.
+    pub failed: Option<String>,
 }
 
 /// The report of one variant, ready to write.
@@ -60,39 +62,37 @@ pub fn gather(plan: &Plan, variants: &[Plan], cache: &Cache) -> Contents {
             stage: stage.name.clone(),
             kind: stage.kind.clone(),
             exhibits: Exhibits::default(),
-            note: None,
+            fresh: manifests[i].is_some(),
+            failed: None,
         };
-        match &manifests[i] {
-            None => section.note = Some("no fresh results: run the pipeline first".into()),
-            Some(manifest) => {
-                let output = |name: &str| read_output(cache, manifest, name);
-                let inputs = || {
-                    let mut inputs = Inputs::new();
-                    for (slot, from, output) in &stage.inputs {
-                        let upstream = manifests[*from].as_ref().ok_or_else(|| {
-                            StageError::msg(format!("input `{slot}` has no fresh results"))
-                        })?;
-                        inputs.insert(slot, read_output(cache, upstream, output)?);
-                    }
-                    Ok(inputs)
-                };
-                let results = Results {
-                    output: &output,
-                    inputs: &inputs,
-                };
-                match stage.stage.report(&stage.params, &results) {
-                    Ok(mut exhibits) => {
-                        // A chart without a number to draw is left out, not drawn empty.
-                        exhibits.charts.retain(|c| {
-                            c.series
-                                .iter()
-                                .flat_map(|s| &s.points)
-                                .any(|p| p.y.is_finite())
-                        });
-                        section.exhibits = exhibits;
-                    }
-                    Err(e) => section.note = Some(format!("could not draw its report: {e}")),
+        if let Some(manifest) = &manifests[i] {
+            let output = |name: &str| read_output(cache, manifest, name);
+            let inputs = || {
+                let mut inputs = Inputs::new();
+                for (slot, from, output) in &stage.inputs {
+                    let upstream = manifests[*from].as_ref().ok_or_else(|| {
+                        StageError::msg(format!("input `{slot}` has no fresh results"))
+                    })?;
+                    inputs.insert(slot, read_output(cache, upstream, output)?);
                 }
+                Ok(inputs)
+            };
+            let results = Results {
+                output: &output,
+                inputs: &inputs,
+            };
+            match stage.stage.report(&stage.params, &results) {
+                Ok(mut exhibits) => {
+                    // A chart without a number to draw is left out, not drawn empty.
+                    exhibits.charts.retain(|c| {
+                        c.series
+                            .iter()
+                            .flat_map(|s| &s.points)
+                            .any(|p| p.y.is_finite())
+                    });
+                    section.exhibits = exhibits;
+                }
+                Err(e) => section.failed = Some(e.to_string()),
             }
         }
         sections.push(section);
@@ -148,10 +148,8 @@ pub fn write(contents: &Contents, dir: &Path) -> Result<Written, String> {
         failed: Vec::new(),
     };
     for section in &contents.sections {
-        if let Some(note) = &section.note
-            && note.starts_with("could not")
-        {
-            written.failed.push((section.stage.clone(), note.clone()));
+        if let Some(why) = &section.failed {
+            written.failed.push((section.stage.clone(), why.clone()));
         }
         let mut charts = Vec::new();
         for (n, chart) in section.exhibits.charts.iter().enumerate() {

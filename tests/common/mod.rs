@@ -143,3 +143,61 @@ pub fn finish(out: Output) -> Ran {
     );
     ran
 }
+
+/// The reconstruction stages on a few objects: the two baselines, a tiny R-GAN and the
+/// metrics (views 1, 2, 4 and 9; a validation split for the training).
+pub const RECONSTRUCTION: &str = r#"
+[stage.objects]
+kind = "objects"
+per_category = 3
+segments = 12
+
+[stage.scans]
+kind = "scans"
+in = { objects = "objects" }
+views = 4
+resolution = [64, 64]
+elevation_deg = 25.0
+
+[stage.voxels]
+kind = "voxels"
+in = { objects = "objects" }
+
+[stage.partials]
+kind = "partials"
+in = { scans = "scans", voxels = "voxels" }
+
+[stage.split]
+kind = "split"
+in = { objects = "objects" }
+test_fraction = 0.34
+validation_fraction = 0.5
+
+[stage.partial_input]
+kind = "partial_input"
+in = { partials = "partials", split = "split" }
+views = [1, 2, 4, 9]
+
+[stage.space_carving]
+kind = "space_carving"
+in = { scans = "scans", voxels = "voxels", split = "split" }
+views = [1, 2, 4, 9]
+
+[stage.train]
+kind = "rgan.train"
+in = { partials = "partials", targets = "voxels", split = "split" }
+width = 2
+latent = 16
+hidden = 16
+epochs = 2
+max_views = 3
+
+[stage.rgan]
+kind = "reconstruct"
+in = { model = "train.model", partials = "partials", targets = "voxels", split = "split" }
+views = [1, 2, 4, 9]
+
+[stage.metrics]
+kind = "metrics"
+in = { reconstructions = ["rgan", "partial_input", "space_carving"], truth = "voxels" }
+"#;
