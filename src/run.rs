@@ -315,6 +315,57 @@ fn reasons(
     }
 }
 
+/// The cores the running stages of a run share: a stage takes those free when it starts
+/// (at least one) and gives them back when it ends, so that stages side by side do not
+/// start a pool of every core each (cores² threads).
+struct CpuBudget {
+    free: std::sync::Mutex<usize>,
+}
+
+/// Cores taken from a [`CpuBudget`], given back on drop.
+struct Cores<'b> {
+    budget: &'b CpuBudget,
+    /// Threads the stage may run.
+    threads: usize,
+    /// How many of them were free in the budget (the rest is the one every stage gets).
+    taken: usize,
+}
+
+impl CpuBudget {
+    fn of_this_machine() -> Self {
+        CpuBudget::new(std::thread::available_parallelism().map_or(1, |n| n.get()))
+    }
+
+    fn new(cores: usize) -> Self {
+        CpuBudget {
+            free: std::sync::Mutex::new(cores),
+        }
+    }
+
+    fn take(&self) -> Cores<'_> {
+        let mut free = self.free.lock().unwrap_or_else(|e| e.into_inner());
+        let taken = *free;
+        *free = 0;
+        Cores {
+            budget: self,
+            threads: taken.max(1),
+            taken,
+        }
+    }
+}
+
+impl Cores<'_> {
+    fn count(&self) -> usize {
+        self.threads
+    }
+}
+
+impl Drop for Cores<'_> {
+    fn drop(&mut self) {
+        *self.budget.free.lock().unwrap_or_else(|e| e.into_inner()) += self.taken;
+    }
+}
+
 fn execute(
     plan: &Plan,
     index: usize,
@@ -323,6 +374,7 @@ fn execute(
     previous: Option<&RunRecord>,
     reporter: &Reporter,
     cancel: &AtomicBool,
+    budget: &CpuBudget,
 ) -> Outcome {
     let stage = &plan.stages[index];
     let (parts, refs) = match key_parts(plan, stage, upstream, cache) {
@@ -390,12 +442,17 @@ fn execute(
     let checkpoints = cache.checkpoint_dir(&key);
     let ctx = Context::new(plan.seed, &plan.base_dir, &sink, cancel).with_checkpoints(&checkpoints);
     // Each running stage gets a thread pool of its own, so a long parallel stage cannot
-    // queue a short one's work behind its own (they share the global pool otherwise).
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let result = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+    // queue a short one's work behind its own (they share the global pool otherwise), as
+    // large as the cores the other running stages leave free.
+    let cores = budget.take();
+    let result = match rayon::ThreadPoolBuilder::new()
+        .num_threads(cores.count())
+        .build()
+    {
         Ok(pool) => pool.install(|| stage.stage.run(&stage.params, &inputs, &ctx)),
         Err(_) => stage.stage.run(&stage.params, &inputs, &ctx),
     };
+    drop(cores);
     let outputs = match result {
         Ok(o) => o,
         Err(error) => return Outcome::Interrupted { key, error },
@@ -568,6 +625,7 @@ pub fn run(
     let mut ready: std::collections::BTreeSet<usize> =
         (0..n).filter(|&i| waiting[i] == 0).collect();
 
+    let budget = &CpuBudget::of_this_machine();
     std::thread::scope(|scope| {
         let (tx, rx) = mpsc::channel::<(usize, Outcome)>();
         let mut running = 0;
@@ -594,7 +652,9 @@ pub fn run(
                         // A panicking stage fails alone: its lock is released as the
                         // stack unwinds, and the scheduler hears of it like any failure.
                         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                            execute(plan, i, &upstream, cache, previous, reporter, cancel)
+                            execute(
+                                plan, i, &upstream, cache, previous, reporter, cancel, budget,
+                            )
                         }))
                         .unwrap_or_else(|panic| Outcome::Failed(panic_message(&*panic)));
                         let _ = tx.send((i, outcome));
@@ -846,6 +906,22 @@ mod tests {
             external: None,
             backend: backend.map(str::to_string),
         }
+    }
+
+    #[test]
+    fn stages_side_by_side_share_the_cores_and_give_them_back() {
+        let budget = CpuBudget::new(4);
+        let first = budget.take();
+        assert_eq!(first.count(), 4);
+        // Nothing is free: the next stage still runs, on one thread.
+        let second = budget.take();
+        assert_eq!(second.count(), 1);
+        drop(first);
+        let third = budget.take();
+        assert_eq!(third.count(), 4);
+        drop(second);
+        drop(third);
+        assert_eq!(budget.take().count(), 4, "the one extra thread is not a core");
     }
 
     #[test]
