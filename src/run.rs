@@ -921,7 +921,11 @@ mod tests {
         assert_eq!(third.count(), 4);
         drop(second);
         drop(third);
-        assert_eq!(budget.take().count(), 4, "the one extra thread is not a core");
+        assert_eq!(
+            budget.take().count(),
+            4,
+            "the one extra thread is not a core"
+        );
     }
 
     #[test]

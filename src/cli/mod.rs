@@ -564,7 +564,8 @@ fn refresh_report(
     registry: &Registry,
 ) {
     let dir = cache.report_dir(&plan.pipeline, plan.variant_label());
-    let stamp = dir.join("keys");
+    // The stage keys the report was drawn from: the same keys, the same report.
+    let stamp = dir.join(".stage-keys");
     let keys: String = ran
         .stages
         .iter()
