@@ -66,6 +66,11 @@ fn run_writes_a_report_with_every_figure_and_its_tables() {
         "no reconstruction pictured"
     );
     assert!(html.matches("data:image/png;base64,").count() >= 4);
+    // What a stage warned of is on the page (here: objects too small to score).
+    assert!(
+        html.contains("<p class=\"warning\">warning: "),
+        "no warning shown"
+    );
     // The DAG, the stage table and the variants compared.
     assert!(html.contains("<h2>Pipeline</h2>") && html.contains(">space_carving<"));
     let stages = std::fs::read_to_string(dir.join("stages.csv")).unwrap();

@@ -19,7 +19,7 @@ th{background:#f4f4f4}td.num{text-align:right;font-variant-numeric:tabular-nums}
 .fresh{color:#1a7f37}.stale{color:#9a6700}figure{display:inline-block;margin:.5em;vertical-align:top}\
 figure.picture img{border:1px solid #ddd}figcaption{font-size:.85em;text-align:center;max-width:240px}\
 pre{background:#f7f7f7;padding:.6em;overflow-x:auto;font-size:.85em}.note{color:#777}\
-.dag{overflow-x:auto}";
+.dag{overflow-x:auto}.warning{background:#fff8c5;border-left:4px solid #d4a72c;padding:.4em .6em;font-size:.9em}";
 
 /// Counts the figures the browser really drew and the pictures it decoded, into
 /// `data-charts` and `data-pictures` on `<body>` ("drawn/total"), and says so on the
@@ -74,7 +74,11 @@ pub fn page(contents: &Contents, drawn: &[Drawn], stages: &[Vec<String>]) -> Str
             .find(|s| s.name == d.section.stage);
         let summary = status.map(|s| s.summary.as_slice()).unwrap_or_default();
         // A one-line summary is already in the stage table.
-        if d.charts.is_empty() && d.pictures.is_empty() && summary.len() < 2 {
+        if d.charts.is_empty()
+            && d.pictures.is_empty()
+            && summary.len() < 2
+            && d.section.warnings.is_empty()
+        {
             continue;
         }
         out += &format!(
@@ -88,6 +92,9 @@ pub fn page(contents: &Contents, drawn: &[Drawn], stages: &[Vec<String>]) -> Str
                 "<p class=\"note\">could not draw its report: {}</p>\n",
                 esc(why)
             );
+        }
+        for warning in &d.section.warnings {
+            out += &format!("<p class=\"warning\">warning: {}</p>\n", esc(warning));
         }
         if !summary.is_empty() {
             out += &format!("<pre>{}</pre>\n", esc(&summary.join("\n")));

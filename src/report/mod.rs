@@ -27,6 +27,8 @@ pub struct Section {
     pub fresh: bool,
     /// Why the stage's report could not be drawn from its results.
     pub failed: Option<String>,
+    /// What the stage warned of when it computed these results.
+    pub warnings: Vec<String>,
 }
 
 /// The report of one variant, ready to write.
@@ -64,6 +66,10 @@ pub fn gather(plan: &Plan, variants: &[Plan], cache: &Cache) -> Contents {
             exhibits: Exhibits::default(),
             fresh: manifests[i].is_some(),
             failed: None,
+            warnings: manifests[i]
+                .iter()
+                .flat_map(|m| m.warnings.clone())
+                .collect(),
         };
         if let Some(manifest) = &manifests[i] {
             let output = |name: &str| read_output(cache, manifest, name);
