@@ -354,21 +354,10 @@ impl Cache {
     /// Where `volgrasp report` writes the report of a pipeline variant by default. Reports
     /// are derived files: `gc` leaves them alone, and deleting one loses nothing.
     pub fn report_dir(&self, pipeline: &str, variant: &str) -> PathBuf {
-        let safe = |s: &str| -> String {
-            s.chars()
-                .map(|c| {
-                    if c.is_ascii_alphanumeric() || "-_.".contains(c) {
-                        c
-                    } else {
-                        '_'
-                    }
-                })
-                .collect()
-        };
         self.root
             .join("reports")
-            .join(safe(pipeline))
-            .join(safe(variant))
+            .join(file_safe(pipeline))
+            .join(file_safe(variant))
     }
 
     /// What the stage that computed `key` said while it ran (`show --log`).
@@ -403,11 +392,17 @@ impl Cache {
 
     /// Runs are recorded per pipeline file, not per pipeline name: an edited copy of a file
     /// that keeps its name has records of its own and cannot orphan the original's results.
-    fn run_path(&self, pipeline: &str, file: &str, variant: &str) -> PathBuf {
+    /// The run records of the pipeline `pipeline` in `file`: keyed by both, so that an
+    /// edited copy with the same name has records of its own.
+    fn runs_dir(&self, pipeline: &str, file: &str) -> PathBuf {
         let file_hash = blake3::hash(file.as_bytes()).to_hex();
         self.root
             .join("runs")
             .join(format!("{pipeline}-{}", &file_hash[..12]))
+    }
+
+    fn run_path(&self, pipeline: &str, file: &str, variant: &str) -> PathBuf {
+        self.runs_dir(pipeline, file)
             .join(format!("{variant}.json"))
     }
 
@@ -579,8 +574,7 @@ impl Cache {
 
     /// The latest recorded runs of the pipeline `pipeline` in `file`, one per variant.
     pub fn runs_of(&self, pipeline: &str, file: &str) -> Vec<RunRecord> {
-        let dir = self.run_path(pipeline, file, "x");
-        files_under(dir.parent().expect("run records are in a folder"))
+        files_under(&self.runs_dir(pipeline, file))
             .iter()
             .filter(|path| !is_history(path))
             .filter_map(|path| parse_run(&fs::read(path).ok()?).ok())
@@ -839,6 +833,19 @@ impl Manifest {
         self.outputs.values().all(|a| is_hash(&a.hash))
             && self.inputs.values().all(|i| is_hash(&i.hash))
     }
+}
+
+/// `name` as a file name: letters, digits, `-`, `_` and `.` kept, anything else `_`.
+pub fn file_safe(name: &str) -> String {
+    name.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
 }
 
 /// The folder, beside a pipeline's run records, of the records they replaced.

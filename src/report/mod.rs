@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use volgrasp_api::report::{Chart, ChartStyle, Exhibits, Results};
 use volgrasp_api::{Inputs, StageError};
 
-use crate::cache::{Cache, Manifest};
+use crate::cache::{Cache, Manifest, file_safe};
 use crate::compare::{self, Comparison, Format};
 use crate::pipeline::Plan;
 use crate::run::{self, Report};
@@ -159,7 +159,7 @@ pub fn write(contents: &Contents, dir: &Path) -> Result<Written, String> {
         }
         let mut charts = Vec::new();
         for (n, chart) in section.exhibits.charts.iter().enumerate() {
-            let name = format!("{}-{}", slug(&section.stage), n + 1);
+            let name = format!("{}-{}", file_safe(&section.stage), n + 1);
             let svg = chart::svg(chart)?;
             let svg_path = root.join("figures").join(format!("{name}.svg"));
             fs::write(&svg_path, &svg).map_err(io(&svg_path))?;
@@ -173,7 +173,7 @@ pub fn write(contents: &Contents, dir: &Path) -> Result<Written, String> {
             let mut pictures = Vec::new();
             for (k, picture) in row.pictures.iter().enumerate() {
                 let png = encode_png(picture.width, picture.height, &picture.rgb)?;
-                let name = format!("{}-{}-{}.png", slug(&section.stage), r + 1, k + 1);
+                let name = format!("{}-{}-{}.png", file_safe(&section.stage), r + 1, k + 1);
                 let path = root.join("pictures").join(&name);
                 fs::write(&path, &png).map_err(io(&path))?;
                 pictures.push((picture.caption.clone(), png));
@@ -309,17 +309,4 @@ fn encode_png(width: usize, height: usize, rgb: &[u8]) -> Result<Vec<u8>, String
     writer.write_image_data(rgb).map_err(|e| e.to_string())?;
     writer.finish().map_err(|e| e.to_string())?;
     Ok(out)
-}
-
-/// A file name made of a stage name: letters, digits, `-` and `_`.
-fn slug(name: &str) -> String {
-    name.chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect()
 }
