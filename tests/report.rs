@@ -100,6 +100,29 @@ fn run_writes_a_report_with_every_figure_and_its_tables() {
 }
 
 #[test]
+fn a_report_never_replaces_a_folder_of_other_files() {
+    let p = Project::new();
+    p.write("p.toml", &scored());
+    p.write("mine/thesis.tex", "months of work");
+    let refused = p.run(&["report", "p.toml", "--out", "mine"]);
+    assert_ne!(refused.code, 0);
+    assert!(
+        refused
+            .stderr
+            .contains("holds files that are not a volgrasp report"),
+        "{}",
+        refused.stderr
+    );
+    assert_eq!(
+        std::fs::read_to_string(p.path("mine/thesis.tex")).unwrap(),
+        "months of work"
+    );
+    // An earlier report is replaced.
+    assert_eq!(p.run(&["report", "p.toml", "--out", "r"]).code, 0);
+    assert_eq!(p.run(&["report", "p.toml", "--out", "r"]).code, 0);
+}
+
+#[test]
 fn a_report_before_any_run_says_what_is_missing_and_creates_no_cache() {
     let p = Project::new();
     p.write("p.toml", &scored());

@@ -130,7 +130,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let (file, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache)?;
             let dir = out.unwrap_or_else(|| cache.report_dir(&plan.pipeline, plan.variant_label()));
-            let written = write_report(&file, &plan, &cache, registry, &dir)?;
+            let written = write_report(&file, &plan, &cache, registry, &dir)
+                .map_err(|e| format!("error: {e}"))?;
             outln!(
                 "report: {} ({} charts, {} pictures; reading {})",
                 written.index.display(),

@@ -18,6 +18,9 @@ use crate::compare::{self, Comparison, Format};
 use crate::pipeline::Plan;
 use crate::run::{self, Report};
 
+/// The file that marks a folder as a report, which a later report may replace.
+const MARKER: &str = ".volgrasp-report";
+
 /// What a stage contributed, or why it contributed nothing.
 pub struct Section {
     pub stage: String,
@@ -135,6 +138,15 @@ pub fn write(contents: &Contents, dir: &Path) -> Result<Written, String> {
         let path = path.to_path_buf();
         move |e: std::io::Error| format!("writing the report at {}: {e}", path.display())
     };
+    // Only an earlier report is replaced: never a folder of someone's own files.
+    let holds_other_files =
+        fs::read_dir(dir).is_ok_and(|mut d| d.next().is_some()) && !dir.join(MARKER).is_file();
+    if holds_other_files {
+        return Err(format!(
+            "{} holds files that are not a volgrasp report; pass --out with a new or empty folder",
+            dir.display()
+        ));
+    }
     let parent = dir.parent().unwrap_or(Path::new("."));
     fs::create_dir_all(parent).map_err(io(parent))?;
     // Built beside the old report, then swapped in, so a reader never sees half of one.
@@ -199,6 +211,7 @@ pub fn write(contents: &Contents, dir: &Path) -> Result<Written, String> {
             fs::write(root.join(name), comparison.render(format)).map_err(io(&root.join(name)))?;
         }
     }
+    fs::write(root.join(MARKER), "1\n").map_err(io(&root.join(MARKER)))?;
     let index = root.join("index.html");
     fs::write(&index, html::page(contents, &drawn, &stages)).map_err(io(&index))?;
 
