@@ -202,3 +202,15 @@ fn a_real_browser_draws_every_figure_with_data_and_logs_no_error() {
         .collect();
     assert!(errors.is_empty(), "console: {errors:#?}");
 }
+
+#[test]
+fn sweep_writes_the_report_of_every_variant() {
+    let p = Project::new();
+    p.write("p.toml", common::SMALL);
+    let sweep = p.run(&["sweep", "p.toml"]);
+    assert_eq!(sweep.code, 0, "{}", sweep.stderr);
+    for variant in ["base", "three_views", "fine"] {
+        let index = p.path(&format!("cache/reports/small/{variant}/index.html"));
+        assert!(index.is_file(), "{variant}: {}", sweep.stdout);
+    }
+}

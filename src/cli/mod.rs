@@ -206,6 +206,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 .chain(file.variants.iter().map(|v| Some(v.name.clone())))
                 .collect();
             let reporter = Reporter::new();
+            let mut plans = Vec::new();
             let mut reports = Vec::new();
             for v in &variants {
                 let plan = file
@@ -222,6 +223,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                     Ok(r) => reports.push(r),
                     Err(e) => return Err(run_error(e)),
                 }
+                plans.push(plan);
             }
             if json {
                 outln!(
@@ -245,6 +247,9 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                     reports.len(),
                     distinct.len()
                 );
+                for (plan, report) in plans.iter().zip(&reports) {
+                    refresh_report(&file, plan, report, &cache, registry);
+                }
             }
             Ok(ExitCode::SUCCESS)
         }
