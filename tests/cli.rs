@@ -152,6 +152,12 @@ fn kinds_lists_params_with_defaults() {
         "{}",
         r.stdout
     );
+    assert!(
+        r.stdout
+            .contains("reads columns object_id, category, vertices, triangles"),
+        "{}",
+        r.stdout
+    );
     let typo = p.run(&["kinds", "scan"]);
     assert_ne!(typo.code, 0);
     assert!(

@@ -482,6 +482,9 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 outln!("{} (version {})\n  {}", k.kind(), k.version(), k.doc());
                 for s in k.inputs() {
                     outln!("  in  {}: {}", s.name, s.doc);
+                    if !s.columns.is_empty() {
+                        outln!("        reads columns {}", s.columns.join(", "));
+                    }
                 }
                 for s in k.outputs() {
                     outln!("  out {}: {}", s.name, s.doc);
