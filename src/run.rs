@@ -142,9 +142,7 @@ pub struct StageReport {
     pub name: String,
     pub kind: String,
     pub key: Option<String>,
-    /// "executed" or "cached" after a run; "fresh" or "stale" from status; "failed" or
-    /// "skipped" when a run stopped.
-    pub state: String,
+    pub state: State,
     pub reasons: Vec<String>,
     pub seconds: f64,
     #[serde(skip)]
@@ -156,7 +154,7 @@ impl StageReport {
     fn of(
         stage: &PlannedStage,
         key: &str,
-        state: &str,
+        state: State,
         manifest: &Manifest,
         reasons: Vec<String>,
     ) -> Self {
@@ -164,11 +162,48 @@ impl StageReport {
             name: stage.name.clone(),
             kind: stage.kind.clone(),
             key: Some(key.to_string()),
-            state: state.into(),
+            state,
             reasons,
             seconds: manifest.seconds,
             summary: manifest.summary.clone(),
         }
+    }
+}
+
+/// Where a stage stands: after a run, `Executed` or `Cached` (`Failed` or `Skipped` when
+/// the run stopped); from `status`, `Fresh` or `Stale`. Written in lower case in JSON.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum State {
+    Executed,
+    Cached,
+    Fresh,
+    Stale,
+    Failed,
+    Skipped,
+}
+
+impl State {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            State::Executed => "executed",
+            State::Cached => "cached",
+            State::Fresh => "fresh",
+            State::Stale => "stale",
+            State::Failed => "failed",
+            State::Skipped => "skipped",
+        }
+    }
+
+    /// Whether the stage's results are in the cache for this plan.
+    pub fn has_results(self) -> bool {
+        matches!(self, State::Executed | State::Cached | State::Fresh)
+    }
+}
+
+impl std::fmt::Display for State {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 
@@ -504,7 +539,7 @@ fn execute(
     // The outputs are stored: the checkpoints that led to them are no longer needed.
     let _ = std::fs::remove_dir_all(&checkpoints);
     reporter.line(&format!("[{}] done in {seconds:.2} s", stage.name));
-    let r = StageReport::of(stage, &key, "executed", &manifest, why);
+    let r = StageReport::of(stage, &key, State::Executed, &manifest, why);
     Outcome::Done(Box::new(manifest), r)
 }
 
@@ -543,7 +578,7 @@ fn cached_outcome(stage: &PlannedStage, key: &str, m: Manifest, reporter: &Repor
             stage.name
         ));
     }
-    let report = StageReport::of(stage, key, "cached", &m, Vec::new());
+    let report = StageReport::of(stage, key, State::Cached, &m, Vec::new());
     Outcome::Done(Box::new(m), report)
 }
 
@@ -733,11 +768,10 @@ pub fn run(
                     kind: s.kind.clone(),
                     key: None,
                     state: if *st == Status::Failed {
-                        "failed"
+                        State::Failed
                     } else {
-                        "skipped"
-                    }
-                    .into(),
+                        State::Skipped
+                    },
                     reasons: Vec::new(),
                     seconds: 0.0,
                     summary: Vec::new(),
@@ -808,7 +842,7 @@ pub fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
             name: stage.name.clone(),
             kind: stage.kind.clone(),
             key: None,
-            state: "stale".into(),
+            state: State::Stale,
             reasons: Vec::new(),
             seconds: 0.0,
             summary: Vec::new(),
@@ -825,7 +859,7 @@ pub fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
                 let forced = plan.force.contains(&stage.name);
                 match (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
                     Some(m) => {
-                        line.state = "fresh".into();
+                        line.state = State::Fresh;
                         line.seconds = m.seconds;
                         line.summary = m.summary.clone();
                         manifests[i] = Some(m);

@@ -15,7 +15,7 @@ use crate::output::{errln, out, outln};
 use crate::pipeline::{PipelineFile, Plan, Settings};
 use crate::progress::Reporter;
 use crate::registry::Registry;
-use crate::run::{self, Report, RunError};
+use crate::run::{self, Report, RunError, State};
 
 mod flags;
 mod print;
@@ -236,7 +236,12 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 }
                 let executed: usize = reports
                     .iter()
-                    .map(|r| r.stages.iter().filter(|s| s.state == "executed").count())
+                    .map(|r| {
+                        r.stages
+                            .iter()
+                            .filter(|s| s.state == State::Executed)
+                            .count()
+                    })
                     .sum();
                 let distinct: std::collections::BTreeSet<_> = reports
                     .iter()
@@ -638,7 +643,7 @@ fn run_error(e: RunError) -> String {
             let done: Vec<&str> = report
                 .stages
                 .iter()
-                .filter(|s| s.state == "executed" || s.state == "cached")
+                .filter(|s| matches!(s.state, State::Executed | State::Cached))
                 .map(|s| s.name.as_str())
                 .collect();
             format!(

@@ -10,7 +10,7 @@ use super::flags::DagFormat;
 use crate::cache::Cache;
 use crate::output::outln;
 use crate::pipeline::Plan;
-use crate::run::Report;
+use crate::run::{Report, State};
 
 /// `status`, or `run --dry-run`, which also adds up what would run.
 pub(super) fn print_status(report: &Report, json: bool, cache: &Path, dry_run: bool) {
@@ -24,7 +24,7 @@ pub(super) fn print_status(report: &Report, json: bool, cache: &Path, dry_run: b
         let stale: Vec<_> = report
             .stages
             .iter()
-            .filter(|s| s.state == "stale")
+            .filter(|s| s.state == State::Stale)
             .collect();
         outln!(
             "would run {} of {} stages (about {:.0} s, from their last runs)",
@@ -97,9 +97,13 @@ pub(super) fn print_report(report: &Report, wall: Option<f64>) {
     let executed = report
         .stages
         .iter()
-        .filter(|s| s.state == "executed")
+        .filter(|s| s.state == State::Executed)
         .count();
-    let cached = report.stages.iter().filter(|s| s.state == "cached").count();
+    let cached = report
+        .stages
+        .iter()
+        .filter(|s| s.state == State::Cached)
+        .count();
     if let Some(wall) = wall {
         outln!("{executed} executed, {cached} cached, {wall:.2} s");
     }

@@ -79,7 +79,7 @@ pub fn svg(plan: &Plan, status: &Report) -> String {
         }
         for (i, s) in plan.stages.iter().enumerate() {
             let (x, y) = corner(i);
-            let fresh = status.stages.get(i).is_some_and(|l| l.state == "fresh");
+            let fresh = status.stages.get(i).is_some_and(|l| l.state.has_results());
             let fill = if fresh {
                 RGBColor(214, 238, 222)
             } else {

@@ -46,7 +46,7 @@ pub fn page(contents: &Contents, drawn: &[Drawn], stages: &[Vec<String>]) -> Str
         .status
         .stages
         .iter()
-        .filter(|s| s.state == "fresh")
+        .filter(|s| s.state.has_results())
         .count();
     let seconds: f64 = contents.status.stages.iter().map(|s| s.seconds).sum();
     out += &format!(

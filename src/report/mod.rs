@@ -239,7 +239,7 @@ fn stage_rows(status: &Report) -> Vec<Vec<String>> {
         rows.push(vec![
             s.name.clone(),
             s.kind.clone(),
-            s.state.clone(),
+            s.state.to_string(),
             format!("{:.2}", s.seconds),
             s.summary.first().cloned().unwrap_or_default(),
         ]);
