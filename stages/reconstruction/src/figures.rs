@@ -1,7 +1,7 @@
 //! What `metrics` shows in the report: IoU against the number of views per method (mean
 //! and 95 % interval over objects), IoU per category in the shape of the paper's Table I
-//! beside the paper's numbers, and pictures of a few test objects' reconstructions next
-//! to their ground truth.
+//! beside the paper's numbers, and pictures of a few test objects' (and an unseen one's)
+//! reconstructions next to their ground truth.
 
 use std::collections::BTreeMap;
 
@@ -163,28 +163,38 @@ fn table_views(rows: &[Scored], wanted: u32) -> u32 {
     }
 }
 
-/// A few test objects, one per category first: the truth, then each method at `views`.
+/// A few test objects, one per category first, and one unseen object: the truth, then
+/// each method at `views`.
 fn pictures(
     p: &MetricsParams,
     results: &Results,
     rows: &[Scored],
     views: u32,
 ) -> Result<Vec<PictureRow>, StageError> {
-    let mut chosen: Vec<(&str, &str)> = Vec::new();
+    // (object, category, split)
+    let mut chosen: Vec<(&str, &str, &str)> = Vec::new();
     let mut test: Vec<&Scored> = rows
         .iter()
         .filter(|r| r.split == "test" && r.views == views && !r.iou.is_nan())
         .collect();
     test.sort_by_key(|r| (r.category, r.object));
     for r in &test {
-        if chosen.len() < PICTURED && !chosen.iter().any(|(_, c)| *c == r.category) {
-            chosen.push((r.object, r.category));
+        if chosen.len() < PICTURED && !chosen.iter().any(|(_, c, _)| *c == r.category) {
+            chosen.push((r.object, r.category, r.split));
         }
     }
     for r in &test {
-        if chosen.len() < PICTURED && !chosen.iter().any(|(o, _)| *o == r.object) {
-            chosen.push((r.object, r.category));
+        if chosen.len() < PICTURED && !chosen.iter().any(|(o, ..)| *o == r.object) {
+            chosen.push((r.object, r.category, r.split));
         }
+    }
+    // And one object of a category never trained on, where there is one.
+    let unseen = rows
+        .iter()
+        .filter(|r| r.split == "unseen" && r.views == views && !r.iou.is_nan())
+        .min_by_key(|r| (r.category, r.object));
+    if let Some(r) = unseen {
+        chosen.push((r.object, r.category, r.split));
     }
     if chosen.is_empty() {
         return Ok(Vec::new());
@@ -193,7 +203,7 @@ fn pictures(
     let truth = inputs.get("truth")?;
     let truth_ids = column::<StringArray>(truth, "object_id")?;
     let mut out = Vec::new();
-    for (object, category) in chosen {
+    for (object, category, split) in chosen {
         let mut pictures = Vec::new();
         if let Some(t) = (0..truth.num_rows()).find(|&r| truth_ids.value(r) == object) {
             let grid = volgrasp_voxels::read_grid(truth, t)?;
@@ -224,7 +234,7 @@ fn pictures(
             }
         }
         out.push(PictureRow {
-            title: format!("{object} ({category})"),
+            title: format!("{object} ({category}, {split})"),
             pictures,
         });
     }
