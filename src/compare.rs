@@ -144,22 +144,13 @@ impl Comparison {
         match format {
             Format::Json => serde_json::to_string_pretty(self).expect("a comparison serializes"),
             Format::Csv => {
-                let quote = |s: &str| {
-                    if s.contains([',', '"', '\n']) {
-                        format!("\"{}\"", s.replace('"', "\"\""))
-                    } else {
-                        s.to_string()
-                    }
-                };
-                let line =
-                    |c: Vec<String>| c.iter().map(|s| quote(s)).collect::<Vec<_>>().join(",");
-                let mut out = line(
+                let mut rows = vec![
                     ["kind", "name"]
                         .iter()
                         .map(|s| s.to_string())
                         .chain(self.variants.iter().cloned())
                         .collect(),
-                ) + "\n";
+                ];
                 for r in &self.rows {
                     let kind = match r.kind {
                         RowKind::Param => "param",
@@ -171,18 +162,15 @@ impl Comparison {
                             .into_iter()
                             .map(|v| if v == "—" { String::new() } else { v }),
                     );
-                    out += &(line(c) + "\n");
+                    rows.push(c);
                 }
-                out
+                crate::tables::csv(&rows)
             }
-            Format::Md => {
-                let mut out = format!("| {} |\n", header.join(" | "));
-                out += &format!("|{}\n", " --- |".repeat(header.len()));
-                for r in &self.rows {
-                    out += &format!("| {} |\n", cells(r).join(" | "));
-                }
-                out
-            }
+            Format::Md => crate::tables::markdown(
+                &std::iter::once(header)
+                    .chain(self.rows.iter().map(cells))
+                    .collect::<Vec<_>>(),
+            ),
             Format::Text => {
                 let table: Vec<Vec<String>> = std::iter::once(header)
                     .chain(self.rows.iter().map(cells))

@@ -14,6 +14,7 @@ pub mod progress;
 pub mod registry;
 pub mod report;
 pub mod run;
+mod tables;
 
 pub use registry::Registry;
 pub use volgrasp_api as api;

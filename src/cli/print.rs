@@ -303,31 +303,16 @@ pub(super) fn to_json_rows(table: &RecordBatch) -> Vec<serde_json::Map<String, s
 }
 
 pub(super) fn to_csv(table: &RecordBatch) -> String {
-    let quote = |s: &str| {
-        if s.contains([',', '"', '\n']) {
-            format!("\"{}\"", s.replace('"', "\"\""))
-        } else {
-            s.to_string()
-        }
-    };
-    let mut out = table
-        .schema()
-        .fields()
-        .iter()
-        .map(|f| quote(f.name()))
-        .collect::<Vec<_>>()
-        .join(",")
-        + "\n";
-    for r in 0..table.num_rows() {
-        let row: Vec<String> = table
-            .columns()
-            .iter()
+    let header = (table.schema().fields().iter())
+        .map(|f| f.name().clone())
+        .collect();
+    let rows = (0..table.num_rows()).map(|r| {
+        (table.columns().iter())
             .map(|c| match json_cell(c, r) {
-                serde_json::Value::String(s) => quote(&s),
-                v => quote(&v.to_string()),
+                serde_json::Value::String(s) => s,
+                v => v.to_string(),
             })
-            .collect();
-        out += &(row.join(",") + "\n");
-    }
-    out
+            .collect()
+    });
+    crate::tables::csv(&std::iter::once(header).chain(rows).collect::<Vec<_>>())
 }

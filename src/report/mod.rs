@@ -17,6 +17,7 @@ use crate::cache::{Cache, Manifest, file_safe};
 use crate::compare::{self, Comparison, Format};
 use crate::pipeline::Plan;
 use crate::run::{self, Report};
+use crate::tables;
 
 /// The file that marks a folder as a report, which a later report may replace.
 const MARKER: &str = ".volgrasp-report";
@@ -201,8 +202,8 @@ pub fn write(contents: &Contents, dir: &Path) -> Result<Written, String> {
     }
     let stages = stage_rows(&contents.status);
     for (name, text) in [
-        ("stages.csv", table_text(&stages, Format::Csv)),
-        ("stages.md", table_text(&stages, Format::Md)),
+        ("stages.csv", tables::csv(&stages)),
+        ("stages.md", tables::markdown(&stages)),
     ] {
         fs::write(root.join(name), text).map_err(io(&root.join(name)))?;
     }
@@ -247,32 +248,6 @@ fn stage_rows(status: &Report) -> Vec<Vec<String>> {
     rows
 }
 
-fn table_text(rows: &[Vec<String>], format: Format) -> String {
-    let quote = |s: &String| {
-        if s.contains([',', '"', '\n']) {
-            format!("\"{}\"", s.replace('"', "\"\""))
-        } else {
-            s.clone()
-        }
-    };
-    match format {
-        Format::Md => {
-            let mut out = String::new();
-            for (i, r) in rows.iter().enumerate() {
-                out += &format!("| {} |\n", r.join(" | ").replace('\n', " "));
-                if i == 0 {
-                    out += &format!("|{}\n", " --- |".repeat(r.len()));
-                }
-            }
-            out
-        }
-        _ => rows
-            .iter()
-            .map(|r| r.iter().map(quote).collect::<Vec<_>>().join(",") + "\n")
-            .collect(),
-    }
-}
-
 /// A chart's data: one row per point.
 fn chart_csv(chart: &Chart) -> String {
     let x = match chart.style {
@@ -303,7 +278,7 @@ fn chart_csv(chart: &Chart) -> String {
             ]);
         }
     }
-    table_text(&rows, Format::Csv)
+    tables::csv(&rows)
 }
 
 fn encode_png(width: usize, height: usize, rgb: &[u8]) -> Result<Vec<u8>, String> {
