@@ -251,12 +251,11 @@ impl Plan {
 
     /// The label as a person reads it: with `-s` settings spelled out.
     pub fn display_name(&self) -> String {
-        match self.variant_label().split_once('+') {
-            Some((variant, _)) if !self.settings.is_empty() => {
-                format!("{variant} -s {}", self.settings.join(" -s "))
-            }
-            _ => self.variant_label().to_string(),
+        if self.settings.is_empty() {
+            return self.variant_label().to_string();
         }
+        let variant = variant_of_label(self.variant_label());
+        format!("{variant} -s {}", self.settings.join(" -s "))
     }
 
     pub fn index_of(&self, stage: &str) -> Option<usize> {
@@ -1028,8 +1027,7 @@ impl PipelineFile {
             variant: if settings.is_empty() {
                 variant.map(str::to_string)
             } else {
-                let hash = blake3::hash(settings.text.as_bytes()).to_hex();
-                Some(format!("{}+{}", variant.unwrap_or("base"), &hash[..8]))
+                Some(settings_label(variant, settings))
             },
             seed: self.seed,
             base_dir: if base_dir.as_os_str().is_empty() {
@@ -1053,6 +1051,18 @@ fn non_finite(v: &toml::Value) -> Option<f64> {
         toml::Value::Table(t) => t.values().find_map(non_finite),
         _ => None,
     }
+}
+
+/// The label of a plan with `-s` settings: its variant, `+`, and a hash of the settings
+/// (so that its run record is its own).
+fn settings_label(variant: Option<&str>, settings: &Settings) -> String {
+    let hash = blake3::hash(settings.text.as_bytes()).to_hex();
+    format!("{}+{}", variant.unwrap_or("base"), &hash[..8])
+}
+
+/// The variant a label names: the label less the settings' hash, if it has one.
+pub fn variant_of_label(label: &str) -> &str {
+    label.split_once('+').map_or(label, |(variant, _)| variant)
 }
 
 /// The top-level tables of a pipeline file.

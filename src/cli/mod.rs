@@ -543,7 +543,7 @@ fn every_plan(
     }
     let recorded = cache.runs_of(&plans[0].pipeline, &run::record_file(&plans[0]));
     for record in recorded.iter().filter(|r| !r.settings.is_empty()) {
-        let variant = record.variant.split('+').next();
+        let variant = Some(crate::pipeline::variant_of_label(&record.variant));
         // A record whose settings no longer apply (the file changed) is left out.
         let Ok(settings) = Settings::parse(&record.settings) else {
             continue;
