@@ -5,7 +5,9 @@ the same 32-segment cylinder (r 2.5 cm, 20 cm, density 500), the same phases (se
 0.3 s, approach 0.5 s, close 0.6 s + 0.15 s, lift 15 cm in 1 s, hold 1 s) at the same
 step (1/240 s) and the same success test (the object's centre moves less than 2 cm in
 the palm's frame). MuJoCo keeps its default solver (Newton, up to 100 iterations);
-volgrasp's rapier world uses 4 solver iterations. One thread.
+volgrasp's rapier world uses 4 solver iterations. One thread. volgrasp's trial also closes
+untouching joints on until contact after the close; in this scene every finger already
+touches the cylinder then, so that phase adds no step.
 
     python3 -m venv bench/.venv-mujoco && bench/.venv-mujoco/bin/pip install mujoco==3.3.7 numpy==2.2.6
     bench/.venv-mujoco/bin/python bench/grasp_mujoco.py
@@ -22,7 +24,9 @@ DT = 1.0 / 240.0
 SIDE, HEIGHT = 0.066, 0.017
 PROXIMAL, DISTAL, RADIUS = 0.0865, 0.0685, 0.011
 KNUCKLE = math.pi / 3
-FLEX, OPEN = 0.3, 0.6
+FLEX = 0.3
+# volgrasp's pre-shape (TrialParams::preshape_rad): proximal at -0.6, distal at 0.3 rad.
+PRESHAPE = (-0.6, 0.3)
 
 
 def cylinder_mesh(r=0.025, z0=0.0, z1=0.2, segments=32):
@@ -87,8 +91,9 @@ def model_xml():
 </mujoco>"""
 
 
-def joints(flex):
-    return [KNUCKLE, flex, flex, KNUCKLE, flex, flex, flex, flex]
+def joints(flex, distal=None):
+    distal = flex if distal is None else distal
+    return [KNUCKLE, flex, distal, KNUCKLE, flex, distal, flex, distal]
 
 
 def trial(model, data, rng):
@@ -108,7 +113,7 @@ def trial(model, data, rng):
             mujoco.mj_step(model, data)
             steps += 1
 
-    open_, closed = joints(FLEX - OPEN), joints(FLEX)
+    open_, closed = joints(min(FLEX, PRESHAPE[0]), min(FLEX, PRESHAPE[1])), joints(FLEX)
     start, grasp, lifted = [0, 0, 0], [0, 0, 0.1], [0, 0, 0.1 - 0.15]
     move(0.3, open_ + start, open_ + start)
     move(0.5, open_ + start, open_ + grasp)

@@ -162,7 +162,7 @@ pub fn build(class: &str, rng: &mut ChaCha8Rng, s: usize) -> Vec<(u8, Mesh)> {
                 ),
                 (
                     PRESS,
-                    cuboid([0.02, -0.008, h - 0.03], [0.03, 0.008, h + 0.002]),
+                    cuboid([0.05, -0.008, h - 0.002], [0.06, 0.008, h + 0.025]),
                 ),
             ]
         }
@@ -212,26 +212,115 @@ fn centre(mesh: &Mesh) -> Vector3<f64> {
         / mesh.vertices.len() as f64
 }
 
+/// Where a press pushes `part`: along its thinnest axis, from the side that nothing else of
+/// `object` covers (a trigger is pushed from the front, not from the handle behind it), onto
+/// the point of the part's surface on that side nearest its centre line (a ring is pressed
+/// on its rim, not through its hole). Returns the outward direction and the point.
+fn press_side(
+    part: &Mesh,
+    object: &Mesh,
+    extent: &Vector3<f64>,
+    from_centre: &Vector3<f64>,
+) -> (Vector3<f64>, Vector3<f64>) {
+    use rand::SeedableRng;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let to_vector = |p: &[f64; 3]| Vector3::new(p[0], p[1], p[2]);
+    let on_part: Vec<Vector3<f64>> = volgrasp_geometry::cloud::sample_surface(part, 1024, &mut rng)
+        .iter()
+        .map(to_vector)
+        .collect();
+    let elsewhere: Vec<Vector3<f64>> =
+        volgrasp_geometry::cloud::sample_surface(object, 4096, &mut rng)
+            .iter()
+            .map(to_vector)
+            .collect();
+    let pc = centre(part);
+    let thin = extent.imin();
+    let covered = |sign: f64| {
+        let mut out = Vector3::zeros();
+        out[thin] = sign;
+        let face = extent[thin] / 2.0 + 0.002;
+        elsewhere
+            .iter()
+            .filter(|p| {
+                let d = *p - pc;
+                d.dot(&out) > face
+                    && (0..3)
+                        .filter(|&k| k != thin)
+                        .all(|k| d[k].abs() <= extent[k] / 2.0 + 0.01)
+            })
+            .count()
+    };
+    // Ties (nothing covers either side) go away from the object's centre, then up.
+    let toward = if from_centre[thin].abs() > 1e-3 {
+        from_centre[thin].signum()
+    } else {
+        1.0
+    };
+    let sign = if covered(-toward) < covered(toward) {
+        -toward
+    } else {
+        toward
+    };
+    let mut out = Vector3::zeros();
+    out[thin] = sign;
+    let top = on_part
+        .iter()
+        .map(|p| (p - pc).dot(&out))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let point = on_part
+        .iter()
+        .filter(|p| (*p - pc).dot(&out) >= top - 0.001)
+        .min_by(|a, b| {
+            let lateral = |p: &Vector3<f64>| {
+                let d = p - pc;
+                (d - out * d.dot(&out)).norm()
+            };
+            lateral(a).total_cmp(&lateral(b))
+        })
+        .copied()
+        .unwrap_or(pc + out * top);
+    (out, point)
+}
+
 /// A grasp on `part` of `object`: the palm faces the part from outside, along the line from
-/// the object's centre through the part's, fingers along the part's longest axis.
+/// the object's centre through the part's (square to a long handle's axis), fingers along
+/// the part's longest axis.
 /// Returns (palm translation, palm rotation wxyz, 16 joint values, posed proxy hand).
 pub fn grasp_on(part: &Mesh, object: &Mesh, label: u8) -> ([f64; 3], [f64; 4], Vec<f64>, Mesh) {
     let (pc, oc) = (centre(part), centre(object));
+    let (lo, hi) = part.bounds().unwrap();
+    let extent = Vector3::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
     let mut out = pc - oc;
+    // A long handle is held from its side, not its end: the approach turns square to the
+    // handle's axis (from above when the handle points at the object's centre).
+    let mut sorted = [extent.x, extent.y, extent.z];
+    sorted.sort_by(f64::total_cmp);
+    if label == HANDLE && sorted[2] > 2.0 * sorted[1] {
+        let mut long = Vector3::zeros();
+        long[extent.imax()] = 1.0;
+        out -= long * out.dot(&long);
+        if out.norm() < 0.01 {
+            out = Vector3::z() - long * long.z;
+        }
+    }
     if out.norm() < 0.01 {
         out = Vector3::x();
     }
-    let out = out.normalize();
-    let reach = part
-        .vertices
-        .iter()
-        .map(|v| (Vector3::from(*v) - pc).dot(&out))
-        .fold(0.0, f64::max);
-    let palm = pc + out * (reach + 0.01);
+    let (out, surface) = if label == PRESS {
+        press_side(part, object, &extent, &(pc - oc))
+    } else {
+        let out = out.normalize();
+        let reach = part
+            .vertices
+            .iter()
+            .map(|v| (Vector3::from(*v) - pc).dot(&out))
+            .fold(0.0, f64::max);
+        (out, pc + out * reach)
+    };
+    let palm = surface + out * 0.01;
     let approach = -out;
     // Fingers along the part's longest extent, orthogonal to the approach.
-    let (lo, hi) = part.bounds().unwrap();
-    let extent = Vector3::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
     let mut along = Vector3::zeros();
     along[extent.imax()] = 1.0;
     let mut fingers = along - approach * along.dot(&approach);

@@ -21,8 +21,9 @@ use volgrasp_api::{
     limits, list_column, list_values, report,
 };
 
+use crate::hand::HandParams;
 use crate::refine::Policies;
-use crate::transfer::{from_knowledge_base, random_near};
+use crate::transfer::{TransferParams, from_knowledge_base, random_near};
 use crate::trial::{Grasp, Outcome, SimObject, Task, TrialParams, trial};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -44,6 +45,8 @@ pub struct EvalParams {
     pub refine: Option<String>,
     /// Half-width of the random grasp's region in metres (default 0.03, the paper's ±3 cm).
     pub random_region_m: f64,
+    /// How a knowledge-base grasp becomes an SDH grasp (standoff, press reach).
+    pub transfer: TransferParams,
     /// The simulation and the tests (see the README's grasp trial section).
     pub trial: TrialParams,
 }
@@ -58,6 +61,7 @@ impl Default for EvalParams {
             random: true,
             refine: None,
             random_region_m: 0.03,
+            transfer: TransferParams::default(),
             trial: TrialParams::default(),
         }
     }
@@ -139,6 +143,8 @@ pub(crate) fn objects_in(
 /// The rank-1 grasp of each (object, task) in a `matches` table.
 pub(crate) fn best_matches(
     table: &arrow_array::RecordBatch,
+    transfer: &TransferParams,
+    hand: &HandParams,
 ) -> Result<BTreeMap<(String, Task), Grasp>, StageError> {
     let ids = column::<StringArray>(table, "query_id")?;
     let tasks = column::<StringArray>(table, "task")?;
@@ -153,7 +159,9 @@ pub(crate) fn best_matches(
         if ranks.value(r) != 1 {
             continue;
         }
-        let grasp = from_knowledge_base(list_values::<Float64Type>(palms, r)?, list_values::<Float64Type>(dofs, r)?)
+        let palm = list_values::<Float64Type>(palms, r)?;
+        let dofs = list_values::<Float64Type>(dofs, r)?;
+        let grasp = from_knowledge_base(palm, dofs, task, transfer, hand)
             .ok_or_else(|| {
                 StageError::msg(format!(
                     "the match for `{}` ({}) has a palm pose or joint values that are not 16 finite numbers",
@@ -169,7 +177,9 @@ pub(crate) fn best_matches(
 impl Stage for GraspEval {
     type Params = EvalParams;
     const KIND: &'static str = "grasp.eval";
-    const VERSION: u32 = 1;
+    // 2: the SDH stands back from the human palm, presses with a straight finger, and
+    // closes until its fingers touch.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Grasp success per task and method with 95 % Wilson intervals: each method's rank-1 retrieved grasp (transferred to the Schunk hand), and a random floor, tried `trials` times on every held-out object's true mesh in a rapier3d simulation.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
@@ -249,6 +259,9 @@ impl Stage for GraspEval {
                 format!("`{r}` is not one of `methods` ({})", p.methods.join(", ")),
             ));
         }
+        p.transfer
+            .check()
+            .map_err(|e| ParamError::new("transfer", e))?;
         p.trial.check().map_err(|e| ParamError::new("trial", e))
     }
 
@@ -304,8 +317,10 @@ impl Stage for GraspEval {
             meshes.retain(|(id, ..)| scored.contains(id));
         }
         let parts = parts_by_object(inputs.get("parts")?)?;
-        let best: Vec<BTreeMap<(String, Task), Grasp>> =
-            matches.iter().map(best_matches).collect::<Result<_, _>>()?;
+        let best: Vec<BTreeMap<(String, Task), Grasp>> = matches
+            .iter()
+            .map(|m| best_matches(m, &p.transfer, &p.trial.hand))
+            .collect::<Result<_, _>>()?;
 
         // Which tasks each object affords, and its simulation model per task (the part
         // the test must touch differs by task).

@@ -152,6 +152,14 @@ impl HandParams {
         Ok(())
     }
 
+    /// The tip of finger `f` held straight (knuckle 0), in the palm frame: the end of its
+    /// distal capsule.
+    pub fn straight_fingertip(&self, f: usize) -> [f64; 3] {
+        let (base, _) = self.finger_base(f);
+        let reach = self.proximal_m + self.distal_m + self.finger_radius_m;
+        [base.x as f64, base.y as f64, base.z as f64 + reach]
+    }
+
     /// Where finger `f` (0, 1: fingers 1 and 2; 2: the thumb) stands on the palm, and the
     /// direction it closes towards at knuckle 0, in the palm frame.
     fn finger_base(&self, f: usize) -> (Vector, Vector) {

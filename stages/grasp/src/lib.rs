@@ -90,6 +90,30 @@ mod tests {
     }
 
     #[test]
+    fn fingers_aimed_short_of_the_object_close_on_until_they_touch() {
+        // From 5 cm above the top, fingers aimed 0.1 rad open stand clear of the 5 cm
+        // cylinder: only closing until contact grips it.
+        let params = TrialParams::default();
+        let object =
+            SimObject::new("cylinder", &cylinder(), Vec::new(), params.density_kg_m3).unwrap();
+        let short = Grasp {
+            palm: from_above(0.0, 0.0, 0.25),
+            joints: three_jaw(-0.1),
+        };
+        let stopping = TrialParams {
+            wrap_speed_rad_s: 0.0,
+            ..params.clone()
+        };
+        for seed in 0..5 {
+            let closing = trial(&object, &short, Task::Lift, &params, seed).unwrap();
+            assert!(closing.success, "seed {seed}: {closing:?}");
+            assert!(closing.fingers_touching.iter().all(|&t| t), "{closing:?}");
+            let stopped = trial(&object, &short, Task::Lift, &stopping, seed).unwrap();
+            assert!(!stopped.success, "seed {seed}: {stopped:?}");
+        }
+    }
+
+    #[test]
     fn the_wrap_holds_under_the_perturbations_of_most_seeds() {
         let params = TrialParams::default();
         let object =

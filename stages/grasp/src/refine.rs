@@ -31,6 +31,7 @@ use volgrasp_ppo::{ActorCritic, Environment, Ppo, PpoParams, Step};
 
 use crate::eval::{best_matches, objects_in, parts_by_object, task_part};
 use crate::hand::{Joints, clamp_to_limits};
+use crate::transfer::TransferParams;
 use crate::trial::{Grasp, Scene, SimObject, Task, TrialParams, trial};
 
 pub const OBSERVATION_SIZE: usize = 13;
@@ -59,6 +60,7 @@ impl Default for Reach {
 pub fn observe(
     object: &SimObject,
     grasp: &Grasp,
+    task: Task,
     params: &TrialParams,
 ) -> Result<Vec<f32>, String> {
     let still = TrialParams {
@@ -66,7 +68,7 @@ pub fn observe(
         perturb_m: 0.0,
         ..params.clone()
     };
-    let (_, contacts) = Scene::new(object, grasp, &still, 0)?.grip(grasp);
+    let (_, contacts, _) = Scene::new(object, grasp, task, &still, 0)?.grip();
     let c = object.centre();
     let relative = [0, 1, 2].map(|k| grasp.palm[k * 4 + 3] - c[k]);
     let distance = relative.iter().map(|x| x * x).sum::<f64>().sqrt();
@@ -159,6 +161,8 @@ pub struct RefineParams {
     pub ppo: PpoParams,
     /// The simulation and the tests.
     pub trial: TrialParams,
+    /// How a knowledge-base grasp becomes an SDH grasp (standoff, press reach).
+    pub transfer: TransferParams,
 }
 
 impl Default for RefineParams {
@@ -177,6 +181,7 @@ impl Default for RefineParams {
                 ..PpoParams::default()
             },
             trial: TrialParams::default(),
+            transfer: TransferParams::default(),
         }
     }
 }
@@ -186,7 +191,8 @@ pub struct GraspTrain;
 impl Stage for GraspTrain {
     type Params = RefineParams;
     const KIND: &'static str = "grasp.train";
-    const VERSION: u32 = 1;
+    // 2: the transfer and the trial of grasp.eval version 2.
+    const VERSION: u32 = 2;
     const DOC: &'static str = "PPO refinement of retrieved grasps (the paper's §II-C): per task, a policy conditioned on the object moves the grasp point within ±3 cm and the Schunk hand's 8 joint targets, rewarded 1 when the trial on the true mesh succeeds; trained on the training split's objects.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
@@ -235,6 +241,9 @@ impl Stage for GraspTrain {
             ));
         }
         p.ppo.check().map_err(|e| ParamError::new("ppo", e))?;
+        p.transfer
+            .check()
+            .map_err(|e| ParamError::new("transfer", e))?;
         p.trial.check().map_err(|e| ParamError::new("trial", e))
     }
 
@@ -261,7 +270,7 @@ impl Stage for GraspTrain {
         let training = objects_in(inputs.get("split")?, &p.subset)?;
         let meshes = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
         let parts = parts_by_object(inputs.get("parts")?)?;
-        let best = best_matches(inputs.get("matches")?)?;
+        let best = best_matches(inputs.get("matches")?, &p.transfer, &p.trial.hand)?;
 
         let mut rows = PolicyRows::default();
         let mut log = LogRows::default();
@@ -296,7 +305,8 @@ impl Stage for GraspTrain {
                     SimObject::new(id, mesh, part, p.trial.density_kg_m3)
                         .map_err(StageError::msg)?,
                 );
-                let observation = observe(&object, grasp, &p.trial).map_err(StageError::msg)?;
+                let observation =
+                    observe(&object, grasp, task, &p.trial).map_err(StageError::msg)?;
                 cases.push(Case {
                     object,
                     grasp: grasp.clone(),
@@ -524,7 +534,7 @@ impl Policies {
         let Some((_, net, reach)) = self.by_task.iter().find(|(t, ..)| *t == task) else {
             return Ok(None);
         };
-        let observation = observe(object, grasp, params)?;
+        let observation = observe(object, grasp, task, params)?;
         Ok(Some(refined(grasp, &net.act(&observation), reach)))
     }
 }

@@ -4,29 +4,86 @@
 //! The mapping, and what it loses:
 //!
 //! - **Palm.** The knowledge base's palm frame has the palm's face at z = 0 facing +z (the
-//!   approach) and the fingers along +x. The SDH's palm keeps the position and the approach
-//!   and is turned 90° about it, so that its fingers close across the direction the human
-//!   fingers lie along: the built-in knowledge base lays them along the part's long axis,
-//!   and the SDH's thumb and fingers then close around that axis, as a hand's fingers curl
-//!   around a handle. AffordPose's own wrist frame was not checked against this convention.
+//!   approach) and the fingers along +x. The SDH's palm keeps the approach and is turned 90°
+//!   about it, so that its fingers close across the direction the human fingers lie along:
+//!   the built-in knowledge base lays them along the part's long axis, and the SDH's thumb
+//!   and fingers then close around that axis, as a hand's fingers curl around a handle.
+//!   AffordPose's own wrist frame was not checked against this convention.
+//! - **Standoff.** A human palm grasps close to the part; the SDH's fingers stand 17 mm
+//!   above its palm and are 155 mm long, so closing there they would push the object
+//!   away. Its palm stands `standoff_m` (default 6 cm) further back along the approach,
+//!   where the fingers, opened wide as the trial pre-shapes them, close around the part.
 //! - **Fingers.** SDH finger 1 takes the index finger's two flexions (dofs 1, 2); finger 2
 //!   the mean of the middle, ring and little fingers' (4, 7, 10 and 5, 8, 11); the thumb its
 //!   last two flexions (14, 15). The knuckles take the spread between index and little
-//!   finger (|dof 0 − dof 9|), clamped to 0…90°. Lost: four fingers become two, abduction
-//!   and the thumb's opposition (12, 13) have no SDH joint, and the human hand's size and
-//!   finger lengths (the SDH is larger) are not matched, so a grasp that is tight for a human
-//!   hand may close on air or collide for the SDH. PPO refinement (`grasp.train`) exists to
-//!   recover that.
+//!   finger (|dof 0 − dof 9|), clamped to 0…90°. In the trial the fingers then close until
+//!   they touch, so these targets are where closing starts from, not where it ends.
+//! - **Press.** A press is a fingertip on the part, not a grip: SDH finger 1 is held
+//!   straight with its tip where the human palm's approach meets the part (1 cm ahead of
+//!   the palm, where the knowledge base places it), the other fingers curled out of the way.
+//! - **Lost.** Four fingers become two; abduction and the thumb's opposition (12, 13) have
+//!   no SDH joint; the human hand's size and finger lengths are not matched (the SDH is
+//!   larger), and one standoff serves every object size, so a grasp that is tight for a
+//!   human hand may close on air or collide for the SDH. PPO refinement (`grasp.train`)
+//!   exists to recover that.
 
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 
-use crate::hand::{JOINT_LIMITS, Joints, clamp_to_limits};
-use crate::trial::Grasp;
+use serde::{Deserialize, Serialize};
 
-/// The SDH grasp for a knowledge-base palm pose (row-major 4×4, object frame) and its 16
-/// joint values. `None` when the joint values are fewer than 16 or not finite.
-pub fn from_knowledge_base(palm: &[f64], dofs: &[f64]) -> Option<Grasp> {
+use crate::hand::{HandParams, JOINT_LIMITS, Joints, clamp_to_limits};
+use crate::trial::{Grasp, Task};
+
+/// How a knowledge-base grasp becomes an SDH grasp (see the module doc).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TransferParams {
+    /// How much further back along the approach than the human palm the SDH's palm stands,
+    /// in metres (default 0.06).
+    pub standoff_m: f64,
+    /// Where a press's fingertip goes: this far ahead of the human palm along its approach
+    /// (default 0.01, where the built-in knowledge base has the part's surface).
+    pub press_reach_m: f64,
+}
+
+impl Default for TransferParams {
+    fn default() -> Self {
+        TransferParams {
+            standoff_m: 0.06,
+            press_reach_m: 0.01,
+        }
+    }
+}
+
+impl TransferParams {
+    pub fn check(&self) -> Result<(), String> {
+        for (name, value) in [
+            ("standoff_m", self.standoff_m),
+            ("press_reach_m", self.press_reach_m),
+        ] {
+            if !(value.is_finite() && value.abs() <= 0.5) {
+                return Err(format!(
+                    "transfer param `{name}` = {value} must be a distance within ±0.5 m"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Finger 1 straight, finger 2 and the thumb curled: the posture of a press.
+const PRESS_JOINTS: Joints = [0.0, 0.0, 0.0, 0.0, 1.5, 1.5, 1.5, 1.5];
+
+/// The SDH grasp of `task` for a knowledge-base palm pose (row-major 4×4, object frame) and
+/// its 16 joint values. `None` when the joint values are fewer than 16 or not finite.
+pub fn from_knowledge_base(
+    palm: &[f64],
+    dofs: &[f64],
+    task: Task,
+    transfer: &TransferParams,
+    hand: &HandParams,
+) -> Option<Grasp> {
     if palm.len() != 16 || dofs.len() < 16 || palm.iter().chain(dofs).any(|x| !x.is_finite()) {
         return None;
     }
@@ -39,18 +96,33 @@ pub fn from_knowledge_base(palm: &[f64], dofs: &[f64]) -> Option<Grasp> {
         sdh[row * 4 + 3] = palm[row * 4 + 3];
     }
     sdh[15] = 1.0;
-    let mean = |i: [usize; 3]| i.iter().map(|&k| dofs[k]).sum::<f64>() / 3.0;
-    let spread = (dofs[0] - dofs[9]).abs();
-    let joints = [
-        spread,
-        dofs[1],
-        dofs[2],
-        spread,
-        mean([4, 7, 10]),
-        mean([5, 8, 11]),
-        dofs[14],
-        dofs[15],
-    ];
+    let rotation = sdh;
+    let axis = |row: usize, column: usize| rotation[row * 4 + column];
+    let joints = if task == Task::Press {
+        // The palm goes back by the straight fingertip's offset, so the tip lands on the part.
+        let tip = hand.straight_fingertip(0);
+        for row in 0..3 {
+            let tip_in_object: f64 = (0..3).map(|k| axis(row, k) * tip[k]).sum();
+            sdh[row * 4 + 3] += transfer.press_reach_m * axis(row, 2) - tip_in_object;
+        }
+        PRESS_JOINTS
+    } else {
+        for row in 0..3 {
+            sdh[row * 4 + 3] -= transfer.standoff_m * axis(row, 2);
+        }
+        let mean = |i: [usize; 3]| i.iter().map(|&k| dofs[k]).sum::<f64>() / 3.0;
+        let spread = (dofs[0] - dofs[9]).abs();
+        [
+            spread,
+            dofs[1],
+            dofs[2],
+            spread,
+            mean([4, 7, 10]),
+            mean([5, 8, 11]),
+            dofs[14],
+            dofs[15],
+        ]
+    };
     Some(Grasp {
         palm: sdh,
         joints: clamp_to_limits(&joints),
@@ -75,7 +147,7 @@ mod tests {
     use rand::SeedableRng;
 
     #[test]
-    fn the_palm_keeps_its_position_and_approach_and_turns_about_it() {
+    fn the_palm_keeps_its_approach_turns_about_it_and_stands_back() {
         // A palm at (1, 2, 3) approaching along −z (turned 180° about x).
         let palm = [
             1.0, 0.0, 0.0, 1.0, //
@@ -89,8 +161,11 @@ mod tests {
         dofs[7] = 0.6;
         dofs[10] = 0.9;
         dofs[9] = 0.2;
-        let g = from_knowledge_base(&palm, &dofs).unwrap();
-        assert_eq!([g.palm[3], g.palm[7], g.palm[11]], [1.0, 2.0, 3.0]);
+        let (transfer, hand) = (TransferParams::default(), HandParams::default());
+        let g = from_knowledge_base(&palm, &dofs, Task::Lift, &transfer, &hand).unwrap();
+        // 6 cm further back along the approach (−z): up.
+        assert_eq!([g.palm[3], g.palm[7]], [1.0, 2.0]);
+        assert!((g.palm[11] - 3.06).abs() < 1e-12);
         assert_eq!([g.palm[2], g.palm[6], g.palm[10]], [0.0, 0.0, -1.0]);
         // Still a rotation: x × y = z.
         let col = |c: usize| [g.palm[c], g.palm[4 + c], g.palm[8 + c]];
@@ -104,7 +179,29 @@ mod tests {
         assert!((g.joints[0] - 0.2).abs() < 1e-12 && g.joints[0] == g.joints[3]);
         assert_eq!(g.joints[1], 0.4);
         assert!((g.joints[4] - 0.6).abs() < 1e-12);
-        assert!(from_knowledge_base(&palm, &dofs[..15]).is_none());
+        assert!(from_knowledge_base(&palm, &dofs[..15], Task::Lift, &transfer, &hand).is_none());
+    }
+
+    #[test]
+    fn a_press_puts_the_straight_fingertip_where_the_approach_meets_the_part() {
+        let palm = [
+            1.0, 0.0, 0.0, 0.1, //
+            0.0, 1.0, 0.0, 0.2, //
+            0.0, 0.0, 1.0, 0.3, //
+            0.0, 0.0, 0.0, 1.0,
+        ];
+        let (transfer, hand) = (TransferParams::default(), HandParams::default());
+        let g = from_knowledge_base(&palm, &[0.5; 16], Task::Press, &transfer, &hand).unwrap();
+        assert_eq!(g.joints, PRESS_JOINTS);
+        let tip = hand.straight_fingertip(0);
+        let tip_in_object: Vec<f64> = (0..3)
+            .map(|row| {
+                g.palm[row * 4 + 3] + (0..3).map(|k| g.palm[row * 4 + k] * tip[k]).sum::<f64>()
+            })
+            .collect();
+        for (got, want) in tip_in_object.iter().zip([0.1, 0.2, 0.31]) {
+            assert!((got - want).abs() < 1e-12, "{tip_in_object:?}");
+        }
     }
 
     #[test]

@@ -10,7 +10,9 @@
 //!
 //! Phases: settle (the object comes to rest, the hand opens at the pre-grasp pose,
 //! `approach_m` back along its approach), approach (the palm moves to the grasp pose),
-//! close (each flex joint from `open_rad` short of its target to the target, then a short
+//! close (each flex joint from the pre-shape to its target; then, except for a press, each
+//! joint whose phalanges touch nothing closes on until they touch the object, as a hand
+//! with tactile pads does, and holds `squeeze_rad` past where they touched; then a short
 //! hold), then the task's test:
 //!
 //! - `lift`: the palm rises `lift_m` in `lift_s` and holds still for `hold_s`. Success if the
@@ -93,10 +95,20 @@ pub struct TrialParams {
     pub approach_m: f64,
     /// Time to move the palm to the grasp pose (default 0.5 s).
     pub approach_s: f64,
-    /// How far short of its target each flex joint starts, in radians (default 0.6).
-    pub open_rad: f64,
+    /// The pre-shape while the palm approaches: the proximal and distal flex of each finger
+    /// (default −0.6 and 0.3 rad: opened wide, tips turned in), or its targets where those
+    /// are more open; the knuckles stand at their targets. A press keeps its targets
+    /// throughout.
+    pub preshape_rad: [f64; 2],
     /// Time to close the fingers, after which they hold for a quarter of it (default 0.6 s).
     pub close_s: f64,
+    /// After closing, a finger that touches nothing keeps closing at this speed (both flex
+    /// joints, rad/s) until it touches the object or its limit, as a hand with tactile
+    /// pads closes until contact (default 2; 0 stops at the targets).
+    pub wrap_speed_rad_s: f64,
+    /// Once a finger touches, its targets are set this far past where it touched, which is
+    /// what squeezes the object (default 0.3 rad).
+    pub squeeze_rad: f64,
     /// Lift height (default 0.15 m, as the paper).
     pub lift_m: f64,
     /// Time to lift (default 1 s).
@@ -109,7 +121,8 @@ pub struct TrialParams {
     pub part_tolerance_m: f64,
     /// Share of the contact force that must lie on the labelled part (default 0.5).
     pub on_part_fraction: f64,
-    /// How far the palm pushes on for `press` (default 0.01 m).
+    /// How far the palm pushes on for `press` (default 0.02 m: a straight finger on the
+    /// compliant motors gives about 1.5 N at 1 cm).
     pub press_depth_m: f64,
     /// Time to push (default 0.5 s).
     pub press_s: f64,
@@ -133,15 +146,17 @@ impl Default for TrialParams {
             settle_s: 0.3,
             approach_m: 0.1,
             approach_s: 0.5,
-            open_rad: 0.6,
+            preshape_rad: [-0.6, 0.3],
             close_s: 0.6,
+            wrap_speed_rad_s: 2.0,
+            squeeze_rad: 0.3,
             lift_m: 0.15,
             lift_s: 1.0,
             hold_s: 1.0,
             slip_m: 0.02,
             part_tolerance_m: 0.01,
             on_part_fraction: 0.5,
-            press_depth_m: 0.01,
+            press_depth_m: 0.02,
             press_s: 0.5,
             press_force_n: 2.0,
             press_slide_m: 0.01,
@@ -173,7 +188,8 @@ impl TrialParams {
             ("perturb_m", self.perturb_m),
             ("settle_s", self.settle_s),
             ("approach_m", self.approach_m),
-            ("open_rad", self.open_rad),
+            ("wrap_speed_rad_s", self.wrap_speed_rad_s),
+            ("squeeze_rad", self.squeeze_rad),
             ("hold_s", self.hold_s),
             ("press_depth_m", self.press_depth_m),
         ];
@@ -198,6 +214,15 @@ impl TrialParams {
                 "`solver_iterations` = {} must be in 1..=100",
                 self.solver_iterations
             ));
+        }
+        for (k, name) in ["proximal", "distal"].into_iter().enumerate() {
+            let [lo, hi] = JOINT_LIMITS[1];
+            if !(lo..=hi).contains(&self.preshape_rad[k]) {
+                return Err(format!(
+                    "`preshape_rad` {name} = {} must be within the flex limits {lo:.3}..={hi:.3}",
+                    self.preshape_rad[k]
+                ));
+            }
         }
         if !(0.0..=1.0).contains(&self.on_part_fraction) {
             return Err(format!(
@@ -388,15 +413,19 @@ pub struct Scene<'o> {
     object_body: RigidBodyHandle,
     object_collider: ColliderHandle,
     params: TrialParams,
+    grasp: Grasp,
+    task: Task,
     palm_start: Pose,
     steps: u64,
 }
 
 impl<'o> Scene<'o> {
-    /// Places `object` (perturbed by `seed`) and the hand at the pre-grasp pose of `grasp`.
+    /// Places `object` (perturbed by `seed`) and the hand at the pre-grasp pose of `grasp`,
+    /// pre-shaped for `task`.
     pub fn new(
         object: &'o SimObject,
         grasp: &Grasp,
+        task: Task,
         params: &TrialParams,
         seed: u64,
     ) -> Result<Scene<'o>, String> {
@@ -450,7 +479,7 @@ impl<'o> Scene<'o> {
         let palm_grasp = object.standing() * palm_in_object;
         let back = palm_grasp.rotation * Vector::new(0.0, 0.0, -params.approach_m as Real);
         let palm_start = Pose::from_parts(palm_grasp.translation + back, palm_grasp.rotation);
-        let open = open_posture(&grasp.joints, params.open_rad);
+        let open = preshape(&grasp.joints, task, params);
         let hand = Hand::build(&mut world, &params.hand, palm_start, &open);
         Ok(Scene {
             world,
@@ -459,6 +488,8 @@ impl<'o> Scene<'o> {
             object_body,
             object_collider,
             params: params.clone(),
+            grasp: grasp.clone(),
+            task,
             palm_start,
             steps: 0,
         })
@@ -552,28 +583,84 @@ impl<'o> Scene<'o> {
     }
 
     /// Settles the object, brings the palm to the grasp pose and closes the fingers; returns
-    /// where the object settled and the contacts once the fingers have closed.
-    pub fn grip(&mut self, grasp: &Grasp) -> (Vector, Contacts) {
+    /// where the object settled, the contacts once the fingers have closed and the joint
+    /// targets the hand then holds.
+    pub fn grip(&mut self) -> (Vector, Contacts, Joints) {
         let p = self.params.clone();
-        let target = clamp_to_limits(&grasp.joints);
-        let open = open_posture(&target, p.open_rad);
+        let target = clamp_to_limits(&self.grasp.joints);
+        let open = preshape(&target, self.task, &p);
         let zero = Vector::ZERO;
         let at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
         self.move_for(p.settle_s, (zero, open), (zero, open), |_| true);
         let settled = self.object_centre();
         self.move_for(p.approach_s, (zero, open), (at_grasp, open), |_| true);
         self.move_for(p.close_s, (at_grasp, open), (at_grasp, target), |_| true);
+        // A press keeps its posture: a finger that closed on the part could not push it.
+        let target = if self.task == Task::Press {
+            target
+        } else {
+            self.close_until_contact(at_grasp, target)
+        };
         let hold = (at_grasp, target);
         self.move_for(p.close_s / 4.0, hold, hold, |_| true);
-        (settled, self.contacts())
+        (settled, self.contacts(), target)
     }
 
-    /// Runs the whole trial of `task`.
-    pub fn run(mut self, grasp: &Grasp, task: Task) -> Outcome {
+    /// Closes each flex joint further, at `wrap_speed_rad_s`, until the phalanges it moves
+    /// touch the object (or it reaches its limit); a joint that touches is then held
+    /// `squeeze_rad` past where it touched. Returns the targets reached.
+    fn close_until_contact(&mut self, palm_offset: Vector, mut target: Joints) -> Joints {
         let p = self.params.clone();
-        let target = clamp_to_limits(&grasp.joints);
+        let mut settled = [false; 8];
+        let squeeze = |target: &mut Joints, settled: &mut [bool; 8], scene: &Scene| {
+            let touch = scene.contacts().per_phalanx;
+            let angles = scene.hand.joint_angles(&scene.world);
+            for (finger, [proximal, distal]) in FLEX_JOINTS.into_iter().enumerate() {
+                // The proximal joint moves both phalanges, the distal one only the tip.
+                let touching = [
+                    (proximal, touch[2 * finger] + touch[2 * finger + 1] > 0.0),
+                    (distal, touch[2 * finger + 1] > 0.0),
+                ];
+                for (joint, touches) in touching {
+                    if settled[joint] || !touches {
+                        continue;
+                    }
+                    settled[joint] = true;
+                    target[joint] = target[joint]
+                        .max(angles[joint] + p.squeeze_rad)
+                        .min(JOINT_LIMITS[joint][1]);
+                }
+            }
+        };
+        squeeze(&mut target, &mut settled, self);
+        if p.wrap_speed_rad_s > 0.0 {
+            let step = p.wrap_speed_rad_s * p.dt_s;
+            let range = JOINT_LIMITS[1][1] - JOINT_LIMITS[1][0];
+            for _ in 0..(range / step).ceil() as u64 {
+                let mut closing = false;
+                for joint in FLEX_JOINTS.into_iter().flatten() {
+                    if !settled[joint] && target[joint] < JOINT_LIMITS[joint][1] {
+                        target[joint] = (target[joint] + step).min(JOINT_LIMITS[joint][1]);
+                        closing = true;
+                    }
+                }
+                if !closing {
+                    break;
+                }
+                self.hand.drive(&mut self.world, palm_offset, &target);
+                self.step();
+                squeeze(&mut target, &mut settled, self);
+            }
+        }
+        target
+    }
+
+    /// Runs the whole trial.
+    pub fn run(mut self) -> Outcome {
+        let task = self.task;
+        let p = self.params.clone();
         let at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
-        let (settled, closed) = self.grip(grasp);
+        let (settled, closed, target) = self.grip();
         let on_part = if closed.total > 0.0 {
             closed.on_part / closed.total
         } else {
@@ -655,17 +742,23 @@ impl<'o> Scene<'o> {
     }
 }
 
-/// The pre-shape: each flex joint `open_rad` short of its target (within its limits);
-/// the knuckles already at theirs.
-pub fn open_posture(target: &Joints, open_rad: f64) -> Joints {
-    let knuckles = [0, 3];
-    clamp_to_limits(&std::array::from_fn(|i| {
-        if knuckles.contains(&i) {
-            target[i]
-        } else {
-            (target[i] - open_rad).max(JOINT_LIMITS[i][0])
-        }
-    }))
+/// The flex joints of fingers 1, 2 and the thumb, proximal then distal, in [`Joints`] order.
+const FLEX_JOINTS: [[usize; 2]; 3] = [[1, 2], [4, 5], [6, 7]];
+
+/// The posture of the hand while it approaches: for a press its targets; otherwise the
+/// knuckles at their targets and each finger's flex joints at `preshape_rad`, or at their
+/// targets where those are more open.
+pub fn preshape(target: &Joints, task: Task, params: &TrialParams) -> Joints {
+    let target = clamp_to_limits(target);
+    if task == Task::Press {
+        return target;
+    }
+    let mut open = target;
+    for [proximal, distal] in FLEX_JOINTS {
+        open[proximal] = target[proximal].min(params.preshape_rad[0]);
+        open[distal] = target[distal].min(params.preshape_rad[1]);
+    }
+    open
 }
 
 /// One trial of `grasp` on `object` for `task`, perturbed by `seed`.
@@ -676,5 +769,5 @@ pub fn trial(
     params: &TrialParams,
     seed: u64,
 ) -> Result<Outcome, String> {
-    Ok(Scene::new(object, grasp, params, seed)?.run(grasp, task))
+    Ok(Scene::new(object, grasp, task, params, seed)?.run())
 }
