@@ -38,6 +38,7 @@ use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
 use serde::{Deserialize, Serialize};
 
 use crate::file_index::FileIndex;
+use crate::remote::Remote;
 
 const MARKER: &str = ".volgrasp-cache";
 /// The stat-keyed hashes of the files stages read from outside the cache.
@@ -55,6 +56,10 @@ pub enum CacheError {
     Corrupt { path: String, why: String },
     #[error("{0}")]
     Busy(String),
+    #[error(
+        "{0}; the local cache is intact: run again once the remote answers, or without --remote"
+    )]
+    Remote(String),
     #[error("{0}")]
     NotACache(String),
 }
@@ -134,6 +139,9 @@ pub struct Provenance {
     /// `git rev-parse HEAD` in the pipeline's folder, when it is in a repository.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub git_revision: Option<String>,
+    /// The remote cache this manifest was taken from, whose outputs may not be here yet.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fetched_from: Option<String>,
 }
 
 impl Provenance {
@@ -159,6 +167,7 @@ impl Provenance {
             host,
             volgrasp_version: env!("CARGO_PKG_VERSION").to_string(),
             git_revision,
+            fetched_from: None,
         }
     }
 }
@@ -206,6 +215,18 @@ pub struct GcReport {
     pub bytes: u64,
 }
 
+/// What `gc` swept from the remote.
+#[derive(Debug, Default)]
+pub struct RemoteGcReport {
+    /// Run records read, whose stages were kept.
+    pub runs: usize,
+    /// Names of the objects removed (or that would be), under the remote's prefix.
+    pub removed: Vec<String>,
+    pub bytes: u64,
+    /// Unreferenced objects younger than the grace period, left for now.
+    pub young: usize,
+}
+
 #[derive(Debug, Default)]
 pub struct VerifyReport {
     pub checked: usize,
@@ -218,6 +239,32 @@ pub struct VerifyReport {
 pub struct Cache {
     root: Arc<PathBuf>,
     files: Arc<FileIndex>,
+    /// The shared tier behind this one (`--remote`), if any: see src/remote.rs.
+    remote: Option<Arc<Remote>>,
+}
+
+impl From<crate::remote::RemoteError> for CacheError {
+    fn from(e: crate::remote::RemoteError) -> Self {
+        CacheError::Remote(e.to_string())
+    }
+}
+
+/// What the remote has of a stage.
+#[derive(Debug)]
+pub enum OnRemote {
+    /// Its manifest, and every output it names.
+    Whole(Manifest),
+    /// A manifest, but not whole: why (the stage is computed, and replaces it).
+    Damaged(String),
+    Absent,
+}
+
+/// Where a stage's result is, for `status` with a remote.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Location {
+    Local,
+    Remote,
+    Missing,
 }
 
 impl Cache {
@@ -252,6 +299,7 @@ impl Cache {
         Ok(Cache {
             root: Arc::new(root.to_path_buf()),
             files: Arc::new(FileIndex::new(root.join(FILE_INDEX))),
+            remote: None,
         })
     }
 
@@ -284,6 +332,17 @@ impl Cache {
 
     pub fn root(&self) -> &Path {
         &self.root
+    }
+
+    /// This cache with `remote` behind it: what is not here is looked up there (and
+    /// verified) before it is computed, and what is computed is uploaded.
+    pub fn with_remote(mut self, remote: Remote) -> Cache {
+        self.remote = Some(Arc::new(remote));
+        self
+    }
+
+    pub fn remote(&self) -> Option<&Remote> {
+        self.remote.as_deref()
     }
 
     /// The blake3 hash of a file outside the cache, memoized by its stat.
@@ -344,11 +403,7 @@ impl Cache {
 
     /// Where the artifact `hash` lives; `hash` must have passed [`is_hash`].
     pub fn artifact_path(&self, hash: &str) -> PathBuf {
-        debug_assert!(is_hash(hash), "artifact name {hash:?} is not a hash");
-        self.root
-            .join("artifacts")
-            .join(&hash[..2])
-            .join(format!("{hash}.arrow"))
+        self.root.join(artifact_name(hash))
     }
 
     /// Where `volgrasp report` writes the report of a pipeline variant by default. Reports
@@ -383,11 +438,7 @@ impl Cache {
     }
 
     fn manifest_path(&self, key: &str) -> PathBuf {
-        debug_assert!(is_hash(key), "manifest name {key:?} is not a hash");
-        self.root
-            .join("stages")
-            .join(&key[..2])
-            .join(format!("{key}.json"))
+        self.root.join(manifest_name(key))
     }
 
     /// Runs are recorded per pipeline file, not per pipeline name: an edited copy of a file
@@ -466,6 +517,9 @@ impl Cache {
         let shown = path.display().to_string();
         let bytes = match fs::read(&path) {
             Ok(b) => b,
+            Err(e) if e.kind() == io::ErrorKind::NotFound && self.remote.is_some() => {
+                self.download_artifact(hash)?
+            }
             Err(e) if e.kind() == io::ErrorKind::NotFound => {
                 return Err(CacheError::Missing { path: shown });
             }
@@ -493,10 +547,230 @@ impl Cache {
         })
     }
 
-    /// Deletes a corrupt artifact (the run has reported it) so that it is rewritten.
+    /// Fetches artifact `hash` from the remote into this cache, if it is there and hashes
+    /// to its name; a corrupt or truncated copy is reported, never stored.
+    fn download_artifact(&self, hash: &str) -> Result<Vec<u8>, CacheError> {
+        let remote = self.remote.as_ref().expect("called with a remote");
+        let name = artifact_name(hash);
+        let shown = format!("{}/{name}", remote.url());
+        let bytes = remote.get(&name)?.ok_or(CacheError::Missing {
+            path: shown.clone(),
+        })?;
+        let actual = blake3::hash(&bytes).to_hex().to_string();
+        if actual != hash {
+            // Known bad: removed there, so that the next run computes it again.
+            let _ = remote.delete(&name);
+            return Err(CacheError::Corrupt {
+                path: shown,
+                why: format!(
+                    "its content hashes to {}, not {} ({} bytes); removed from the remote, so the next run computes it again",
+                    &actual[..12],
+                    &hash[..12],
+                    bytes.len()
+                ),
+            });
+        }
+        // A command that only reads may run on a folder that is not a cache yet: it then
+        // uses the bytes without keeping them.
+        if is_cache(&self.root) {
+            self.write_atomic(&self.artifact_path(hash), &bytes)?;
+        }
+        Ok(bytes)
+    }
+
+    /// Deletes a corrupt artifact (the run has reported it) so that it is rewritten, here
+    /// and on the remote.
     pub fn discard(&self, hash: &str) {
         if is_hash(hash) {
             let _ = fs::remove_file(self.artifact_path(hash));
+            if let Some(remote) = &self.remote {
+                let _ = remote.delete(&artifact_name(hash));
+            }
+        }
+    }
+
+    /// The manifest of stage `key` from the remote, stored here, if the remote has it and
+    /// every output it names (the outputs themselves are downloaded when read).
+    pub fn fetch_remote(&self, key: &str) -> Result<OnRemote, CacheError> {
+        let mut found = self.find_remote(key)?;
+        if let (OnRemote::Whole(manifest), Some(remote)) = (&mut found, &self.remote) {
+            manifest.provenance.fetched_from = Some(remote.url().to_string());
+            self.write_manifest(manifest)?;
+        }
+        Ok(found)
+    }
+
+    /// What [`Cache::fetch_remote`] would fetch, storing nothing (for `status`); `None`
+    /// also when the remote does not answer.
+    pub fn remote_manifest(&self, key: &str) -> Option<Manifest> {
+        match self.find_remote(key) {
+            Ok(OnRemote::Whole(m)) => Some(m),
+            _ => None,
+        }
+    }
+
+    fn find_remote(&self, key: &str) -> Result<OnRemote, CacheError> {
+        let Some(remote) = self.remote.as_ref().filter(|_| is_hash(key)) else {
+            return Ok(OnRemote::Absent);
+        };
+        let name = manifest_name(key);
+        let Some(bytes) = remote.get(&name)? else {
+            return Ok(OnRemote::Absent);
+        };
+        let Some(manifest) = serde_json::from_slice::<Manifest>(&bytes)
+            .ok()
+            .filter(|m| m.key == key && m.names_only_hashes())
+        else {
+            return Ok(OnRemote::Damaged(format!(
+                "the remote's {name} is not a manifest volgrasp wrote"
+            )));
+        };
+        for (output, a) in &manifest.outputs {
+            let local = fs::metadata(self.artifact_path(&a.hash)).is_ok_and(|m| m.len() == a.bytes);
+            if local {
+                continue;
+            }
+            let size = remote.size(&artifact_name(&a.hash))?;
+            if size != Some(a.bytes) {
+                let found = size.map_or("missing".to_string(), |n| format!("{n} bytes"));
+                return Ok(OnRemote::Damaged(format!(
+                    "the remote's copy of output `{output}` is truncated or corrupt ({found}, not {} bytes)",
+                    a.bytes
+                )));
+            }
+        }
+        Ok(OnRemote::Whole(manifest))
+    }
+
+    /// Uploads the outputs of `manifest`, then the manifest, each only if absent there.
+    /// Returns how many objects were written.
+    pub fn publish(&self, manifest: &Manifest) -> Result<usize, CacheError> {
+        let Some(remote) = &self.remote else {
+            return Ok(0);
+        };
+        let mut written = 0;
+        for a in manifest.outputs.values() {
+            let name = artifact_name(&a.hash);
+            if remote.size(&name)? == Some(a.bytes) {
+                continue;
+            }
+            let path = self.artifact_path(&a.hash);
+            let bytes = fs::read(&path).map_err(io_err(&path))?;
+            // A copy of another size is corrupt or truncated: replace it.
+            remote.delete(&name)?;
+            written += usize::from(remote.put_if_absent(&name, bytes)?);
+        }
+        // Where this copy came from is said only here.
+        let mut shared = manifest.clone();
+        shared.provenance.fetched_from = None;
+        let bytes = serde_json::to_vec_pretty(&shared).expect("manifests serialize");
+        written += usize::from(remote.put_if_absent(&manifest_name(&manifest.key), bytes)?);
+        Ok(written)
+    }
+
+    /// Uploads a run record (replacing the remote's), which `gc --remote` keeps results of.
+    pub fn publish_run(&self, record: &RunRecord) -> Result<(), CacheError> {
+        let Some(remote) = &self.remote else {
+            return Ok(());
+        };
+        let path = self.run_path(&record.pipeline, &record.file, &record.variant);
+        let name = path
+            .strip_prefix(self.root.as_path())
+            .expect("run records are in the cache")
+            .to_string_lossy()
+            .replace('\\', "/");
+        let bytes = serde_json::to_vec_pretty(record).expect("run records serialize");
+        Ok(remote.put(&name, bytes)?)
+    }
+
+    /// Mark and sweep on the remote: every manifest a run record there names, and the
+    /// artifacts those manifests name, are kept; other manifests and artifacts are removed
+    /// once older than `grace`. S3 has no locks, so the grace period is the guarantee: a
+    /// run elsewhere uploads each stage's artifacts, then its manifest, and its run record
+    /// at the end, and what it uploaded is safe while that run takes less than `grace`.
+    pub fn gc_remote(
+        &self,
+        dry_run: bool,
+        grace: std::time::Duration,
+    ) -> Result<RemoteGcReport, CacheError> {
+        let remote = self
+            .remote
+            .as_ref()
+            .ok_or_else(|| CacheError::Remote("no remote cache to sweep".into()))?;
+        let mut report = RemoteGcReport::default();
+        let mut keys = BTreeSet::new();
+        for listed in remote.list("runs")? {
+            let bytes = remote.get(&listed.name)?.unwrap_or_default();
+            // A record that cannot be read protects nothing we can name: stop rather than
+            // delete what it may protect.
+            let record = parse_run(&bytes).map_err(|why| {
+                CacheError::Remote(format!(
+                    "the remote's run record {} {why}; remove it or fix it before `gc`",
+                    listed.name
+                ))
+            })?;
+            report.runs += 1;
+            keys.extend(
+                record
+                    .stages
+                    .into_iter()
+                    .chain(record.interrupted)
+                    .map(|(_, k)| k),
+            );
+        }
+        let mut hashes = BTreeSet::new();
+        for key in &keys {
+            let Some(bytes) = remote.get(&manifest_name(key))? else {
+                continue;
+            };
+            if let Some(m) = serde_json::from_slice::<Manifest>(&bytes)
+                .ok()
+                .filter(|m| m.names_only_hashes())
+            {
+                hashes.extend(m.outputs.into_values().map(|a| a.hash));
+            }
+        }
+        let now = std::time::SystemTime::now();
+        for (dir, keep, extension) in [("stages", &keys, ".json"), ("artifacts", &hashes, ".arrow")]
+        {
+            for listed in remote.list(dir)? {
+                let stem = listed
+                    .name
+                    .rsplit('/')
+                    .next()
+                    .and_then(|file| file.strip_suffix(extension));
+                if stem.is_some_and(|h| keep.contains(h)) {
+                    continue;
+                }
+                if now.duration_since(listed.modified).unwrap_or_default() < grace {
+                    report.young += 1;
+                    continue;
+                }
+                if !dry_run {
+                    remote.delete(&listed.name)?;
+                }
+                report.bytes += listed.bytes;
+                report.removed.push(listed.name);
+            }
+        }
+        Ok(report)
+    }
+
+    /// Where the result of `manifest` is: here, only on the remote, or nowhere whole.
+    pub fn location(&self, manifest: &Manifest) -> Location {
+        if self.outputs_here(manifest) {
+            return Location::Local;
+        }
+        let on_remote = self.remote.as_ref().is_some_and(|remote| {
+            manifest
+                .outputs
+                .values()
+                .all(|a| remote.size(&artifact_name(&a.hash)).ok().flatten() == Some(a.bytes))
+        });
+        if on_remote {
+            Location::Remote
+        } else {
+            Location::Missing
         }
     }
 
@@ -512,9 +786,13 @@ impl Cache {
             .filter(|m| m.key == key && m.names_only_hashes())
     }
 
-    /// Whether every output of `manifest` is on disk at its recorded size (cheap: no
-    /// hashing, which happens when an artifact is read).
+    /// Whether every output of `manifest` can be read: on disk at its recorded size (cheap:
+    /// no hashing, which happens when an artifact is read), or on the remote.
     pub fn outputs_present(&self, manifest: &Manifest) -> bool {
+        self.location(manifest) != Location::Missing
+    }
+
+    fn outputs_here(&self, manifest: &Manifest) -> bool {
         manifest
             .outputs
             .values()
@@ -533,14 +811,14 @@ impl Cache {
     }
 
     /// Records a run; an unchanged record is not rewritten, so a fully cached rerun writes
-    /// nothing (and works on a full disk).
-    pub fn write_run(&self, record: &RunRecord) -> Result<(), CacheError> {
+    /// nothing (and works on a full disk). Whether it wrote.
+    pub fn write_run(&self, record: &RunRecord) -> Result<bool, CacheError> {
         if self
             .read_run(&record.pipeline, &record.file, &record.variant)
             .as_ref()
             == Some(record)
         {
-            return Ok(());
+            return Ok(false);
         }
         let bytes = serde_json::to_vec_pretty(record).expect("run records serialize");
         let path = self.run_path(&record.pipeline, &record.file, &record.variant);
@@ -556,7 +834,8 @@ impl Cache {
                 .join(format!("{nanos:024}-{}.json", std::process::id()));
             self.write_atomic(&history, &old)?;
         }
-        self.write_atomic(&path, &bytes)
+        self.write_atomic(&path, &bytes)?;
+        Ok(true)
     }
 
     /// Where the earlier records of the run record at `path` are kept.
@@ -771,7 +1050,9 @@ impl Cache {
                     for (name, a) in &m.outputs {
                         if bad_artifacts.contains(&a.hash) {
                             broken = true;
-                        } else if !self.artifact_path(&a.hash).exists() {
+                        } else if !self.artifact_path(&a.hash).exists()
+                            && m.provenance.fetched_from.is_none()
+                        {
                             broken = true;
                             report.bad.push(format!(
                                 "{}: output `{name}` ({}) is missing",
@@ -860,6 +1141,19 @@ fn is_history(path: &Path) -> bool {
         .map(Path::file_name)
         .collect();
     matches!(names.as_slice(), [_, Some(h), _, Some(r)] if *h == HISTORY && *r == "runs")
+}
+
+/// An artifact's name relative to a cache's root, locally and on a remote; `hash` must
+/// have passed [`is_hash`].
+fn artifact_name(hash: &str) -> String {
+    debug_assert!(is_hash(hash), "artifact name {hash:?} is not a hash");
+    format!("artifacts/{}/{hash}.arrow", &hash[..2])
+}
+
+/// A manifest's name relative to a cache's root; `key` must have passed [`is_hash`].
+fn manifest_name(key: &str) -> String {
+    debug_assert!(is_hash(key), "manifest name {key:?} is not a hash");
+    format!("stages/{}/{key}.json", &key[..2])
 }
 
 fn parse_run(bytes: &[u8]) -> Result<RunRecord, String> {

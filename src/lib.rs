@@ -12,6 +12,7 @@ mod output;
 pub mod pipeline;
 pub mod progress;
 pub mod registry;
+pub mod remote;
 pub mod report;
 pub mod run;
 mod tables;

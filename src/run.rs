@@ -11,7 +11,7 @@ use std::time::Instant;
 use serde::Serialize;
 use volgrasp_api::{Context, Inputs, StageError};
 
-use crate::cache::{Cache, CacheError, InputRef, Manifest, RunRecord};
+use crate::cache::{Cache, CacheError, InputRef, Manifest, OnRemote, RunRecord};
 use crate::pipeline::{Plan, PlannedStage};
 use crate::progress::Reporter;
 
@@ -177,6 +177,9 @@ impl StageReport {
 pub enum State {
     Executed,
     Cached,
+    /// On the remote cache (`--remote`) only: a run takes it from there instead of
+    /// computing it (and then reports this state for it).
+    Remote,
     Fresh,
     Stale,
     Failed,
@@ -188,6 +191,7 @@ impl State {
         match self {
             State::Executed => "executed",
             State::Cached => "cached",
+            State::Remote => "remote",
             State::Fresh => "fresh",
             State::Stale => "stale",
             State::Failed => "failed",
@@ -197,7 +201,10 @@ impl State {
 
     /// Whether the stage's results are in the cache for this plan.
     pub fn has_results(self) -> bool {
-        matches!(self, State::Executed | State::Cached | State::Fresh)
+        matches!(
+            self,
+            State::Executed | State::Cached | State::Remote | State::Fresh
+        )
     }
 }
 
@@ -418,7 +425,7 @@ fn execute(
         Err(e) => return Outcome::Failed(e),
     };
     let key = parts.key();
-    let cached = |m: Manifest| cached_outcome(stage, &key, m, reporter);
+    let cached = |m: Manifest| cached_outcome(stage, &key, m, reporter, State::Cached);
     let forced = plan.force.contains(&stage.name);
     if let Some(m) = (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
         return cached(m);
@@ -442,6 +449,24 @@ fn execute(
     };
     if let Some(m) = (cache.manifest(&key)).filter(|m| !forced && cache.outputs_present(m)) {
         return cached(m);
+    }
+    if !forced {
+        match cache.fetch_remote(&key) {
+            Ok(OnRemote::Whole(m)) => {
+                reporter.line(&format!(
+                    "[{}] fetched ({}) from the remote cache",
+                    stage.name,
+                    &key[..8]
+                ));
+                return cached_outcome(stage, &key, m, reporter, State::Remote);
+            }
+            Ok(OnRemote::Damaged(why)) => reporter.line(&format!(
+                "warning: [{}] {why}: computing it again",
+                stage.name
+            )),
+            Ok(OnRemote::Absent) => {}
+            Err(e) => return Outcome::Failed(e.to_string()),
+        }
     }
 
     let mut inputs = Inputs::new();
@@ -536,6 +561,9 @@ fn execute(
     if let Err(e) = cache.write_manifest(&manifest) {
         return Outcome::Failed(e.to_string());
     }
+    if let Err(e) = cache.publish(&manifest) {
+        return Outcome::Failed(format!("computed, but not uploaded: {e}"));
+    }
     // The outputs are stored: the checkpoints that led to them are no longer needed.
     let _ = std::fs::remove_dir_all(&checkpoints);
     reporter.line(&format!("[{}] done in {seconds:.2} s", stage.name));
@@ -565,7 +593,13 @@ fn stage_log(stage: &PlannedStage, manifest: &Manifest, lines: &[String]) -> Str
 }
 
 /// What a stage found in the cache reports, saying its stored warnings again, briefly.
-fn cached_outcome(stage: &PlannedStage, key: &str, m: Manifest, reporter: &Reporter) -> Outcome {
+fn cached_outcome(
+    stage: &PlannedStage,
+    key: &str,
+    m: Manifest,
+    reporter: &Reporter,
+    state: State,
+) -> Outcome {
     if let Some(first) = m.warnings.first() {
         let short: String = first.chars().take(160).collect();
         let cut = if short.len() < first.len() { "…" } else { "" };
@@ -578,7 +612,7 @@ fn cached_outcome(stage: &PlannedStage, key: &str, m: Manifest, reporter: &Repor
             stage.name
         ));
     }
-    let report = StageReport::of(stage, key, State::Cached, &m, Vec::new());
+    let report = StageReport::of(stage, key, state, &m, Vec::new());
     Outcome::Done(Box::new(m), report)
 }
 
@@ -599,7 +633,7 @@ fn already_cached(
     let (parts, _) = key_parts(plan, stage, upstream, cache).ok()??;
     let key = parts.key();
     let m = cache.manifest(&key).filter(|m| cache.outputs_present(m))?;
-    Some(cached_outcome(stage, &key, m, reporter))
+    Some(cached_outcome(stage, &key, m, reporter, State::Cached))
 }
 
 /// The pipeline file as run records name it: its canonical path, so that the same file
@@ -804,13 +838,18 @@ pub fn run(
             }
         }
     }
-    let recorded = cache.write_run(&RunRecord {
+    let record = RunRecord {
         pipeline: plan.pipeline.clone(),
         variant: plan.variant_label().to_string(),
         file: record_file(plan),
         stages,
         settings: plan.settings.clone(),
         interrupted,
+    };
+    // The remote's copy of the record is what its `gc` keeps results of.
+    let recorded = cache.write_run(&record).and_then(|changed| match changed {
+        true => cache.publish_run(&record),
+        false => Ok(()),
     });
     if let Some((stage, message)) = failure {
         return Err(RunError::Stage {
@@ -865,9 +904,20 @@ pub fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
                         manifests[i] = Some(m);
                     }
                     None if forced => line.reasons = vec!["forced (--force)".into()],
-                    None => {
-                        line.reasons = reasons(cache, previous.as_ref(), &stage.name, &parts, &key)
-                    }
+                    None => match cache.remote_manifest(&key) {
+                        Some(m) => {
+                            line.state = State::Remote;
+                            line.seconds = m.seconds;
+                            line.summary = m.summary.clone();
+                            line.reasons =
+                                vec!["on the remote cache: a run takes it from there".into()];
+                            manifests[i] = Some(m);
+                        }
+                        None => {
+                            line.reasons =
+                                reasons(cache, previous.as_ref(), &stage.name, &parts, &key)
+                        }
+                    },
                 }
                 line.key = Some(key);
             }

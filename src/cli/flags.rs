@@ -23,6 +23,11 @@ pub(super) struct Cli {
         value_name = "STAGE.PARAM=VALUE"
     )]
     pub(super) set: Vec<String>,
+    /// A shared remote cache behind the local one: `s3://BUCKET/PREFIX` (credentials and
+    /// `AWS_ENDPOINT` as for any S3 client) or a folder. Stages are looked up there before
+    /// they are computed, and what is computed is uploaded.
+    #[arg(long, global = true, env = "VOLGRASP_REMOTE", value_name = "URL")]
+    pub(super) remote: Option<String>,
     #[command(subcommand)]
     pub(super) command: Command,
 }
@@ -172,6 +177,20 @@ pub(super) enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Upload a pipeline variant's results (those in the local cache) and its run record to
+    /// the remote (`--remote`); what is there already is left alone.
+    Push {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+    },
+    /// Download a pipeline variant's results from the remote (`--remote`), checking each
+    /// against its content hash.
+    Pull {
+        pipeline: PathBuf,
+        #[arg(long)]
+        variant: Option<String>,
+    },
     /// Remove cached files that no recorded run references.
     Gc {
         #[arg(long)]
@@ -180,6 +199,10 @@ pub(super) enum Command {
         /// latest only).
         #[arg(long, default_value_t = 1, value_name = "N")]
         keep_last: usize,
+        /// With `--remote`: sweep the remote too, removing what no run record there names
+        /// once it is older than this many hours (it has no locks; see the README).
+        #[arg(long, value_name = "HOURS")]
+        remote_grace_hours: Option<f64>,
     },
     /// Check every cached file; exit non-zero naming the bad ones.
     Verify {

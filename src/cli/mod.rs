@@ -9,12 +9,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use arrow_array::RecordBatch;
 use clap::Parser;
 
-use crate::cache::Cache;
+use crate::cache::{Cache, OnRemote};
 use crate::compare::{Column, compare_columns};
 use crate::output::{errln, out, outln};
 use crate::pipeline::{PipelineFile, Plan, Settings};
 use crate::progress::Reporter;
 use crate::registry::Registry;
+use crate::remote::Remote;
 use crate::run::{self, Report, RunError, State};
 
 mod flags;
@@ -55,18 +56,30 @@ fn load_plan(
     Ok((file, plan))
 }
 
-fn open_cache(dir: &Path) -> Result<Cache, String> {
-    Cache::open(dir).map_err(|e| format!("error: cannot open the cache: {e}"))
+fn open_cache(dir: &Path, remote: Option<&str>) -> Result<Cache, String> {
+    let cache = Cache::open(dir).map_err(|e| format!("error: cannot open the cache: {e}"))?;
+    with_remote(cache, remote)
 }
 
 /// For commands that only read: creates no folder.
-fn open_read_only_cache(dir: &Path) -> Result<Cache, String> {
-    Cache::open_read_only(dir).map_err(|e| format!("error: cannot open the cache: {e}"))
+fn open_read_only_cache(dir: &Path, remote: Option<&str>) -> Result<Cache, String> {
+    let cache =
+        Cache::open_read_only(dir).map_err(|e| format!("error: cannot open the cache: {e}"))?;
+    with_remote(cache, remote)
+}
+
+fn with_remote(cache: Cache, remote: Option<&str>) -> Result<Cache, String> {
+    match remote {
+        Some(url) => Ok(cache.with_remote(Remote::open(url).map_err(|e| format!("error: {e}"))?)),
+        None => Ok(cache),
+    }
 }
 
 fn open_existing_cache(dir: &Path) -> Result<Cache, String> {
     Cache::open_existing(dir).map_err(|e| format!("error: {e}"))
 }
+
+const NO_REMOTE: &str = "error: no remote cache: give one with --remote URL or VOLGRASP_REMOTE (s3://BUCKET/PREFIX or a folder)";
 
 fn cancel_flag() -> &'static AtomicBool {
     static CANCEL: AtomicBool = AtomicBool::new(false);
@@ -111,11 +124,11 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             }
             plan.force = force;
             if dry_run {
-                let cache = open_read_only_cache(&cli.cache)?;
+                let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
                 print_status(&run::status(&plan, &cache), json, &cli.cache, true);
                 return Ok(ExitCode::SUCCESS);
             }
-            let cache = open_cache(&cli.cache)?;
+            let cache = open_cache(&cli.cache, cli.remote.as_deref())?;
             let (code, report) = run_one(&plan, &cache, jobs_or_default(jobs), json)?;
             if let Some(report) = report.filter(|_| !json) {
                 refresh_report(&file, &full, &report, &cache, registry);
@@ -128,7 +141,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             out,
         } => {
             let (file, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
-            let cache = open_read_only_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
             let dir = out.unwrap_or_else(|| cache.report_dir(&plan.pipeline, plan.variant_label()));
             let written = write_report(&file, &plan, &cache, registry, &dir)
                 .map_err(|e| format!("error: {e}"))?;
@@ -151,7 +164,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let (file, cache) = (
                 load_checked(&pipeline, registry)?,
-                open_read_only_cache(&cli.cache)?,
+                open_read_only_cache(&cli.cache, cli.remote.as_deref())?,
             );
             let plans = if variant.is_empty() {
                 every_plan(&file, registry, &cache)?
@@ -169,7 +182,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let (file, cache) = (
                 load_checked(&pipeline, registry)?,
-                open_read_only_cache(&cli.cache)?,
+                open_read_only_cache(&cli.cache, cli.remote.as_deref())?,
             );
             let comparison = match b {
                 Some(b) => {
@@ -201,7 +214,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let file = PipelineFile::load(&pipeline).map_err(|e| e.to_string())?;
             file.check(registry).map_err(|e| e.to_string())?;
-            let cache = open_cache(&cli.cache)?;
+            let cache = open_cache(&cli.cache, cli.remote.as_deref())?;
             let variants: Vec<Option<String>> = std::iter::once(None)
                 .chain(file.variants.iter().map(|v| Some(v.name.clone())))
                 .collect();
@@ -264,7 +277,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             json,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
-            let cache = open_read_only_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
             print_status(&run::status(&plan, &cache), json, &cli.cache, false);
             Ok(ExitCode::SUCCESS)
         }
@@ -299,7 +312,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             log,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
-            let cache = open_read_only_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
             if log {
                 let StageOutput { manifest, .. } = output_table(&plan, &cache, &stage, None)?;
                 let text = cache.read_log(&manifest.key).ok_or_else(|| {
@@ -343,7 +356,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             output,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
-            let cache = open_read_only_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
             let Some(stage) = stage else {
                 let (_, manifests) = run::inspect(&plan, &cache);
                 for (s, m) in plan.stages.iter().zip(manifests) {
@@ -384,7 +397,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             out,
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
-            let cache = open_read_only_cache(&cli.cache)?;
+            let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
             let is_grasp_eval = plan
                 .index_of(&stage)
                 .is_some_and(|i| plan.stages[i].kind == "grasp.eval");
@@ -411,8 +424,109 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             outln!("{line}");
             Ok(ExitCode::SUCCESS)
         }
-        Command::Gc { dry_run, keep_last } => {
+        Command::Push { pipeline, variant } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
+            let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
+            let remote = cache.remote().ok_or(NO_REMOTE)?.url().to_string();
+            let (report, manifests) = run::inspect(&plan, &cache);
+            let (mut stages, mut objects) = (0, 0);
+            for (line, manifest) in report.stages.iter().zip(&manifests) {
+                let Some(m) = manifest.as_ref().filter(|_| line.state == State::Fresh) else {
+                    continue;
+                };
+                objects += cache
+                    .publish(m)
+                    .map_err(|e| format!("error: [{}] {e}", line.name))?;
+                stages += 1;
+            }
+            if let Some(record) = cache.read_run(
+                &plan.pipeline,
+                &run::record_file(&plan),
+                plan.variant_label(),
+            ) {
+                cache
+                    .publish_run(&record)
+                    .map_err(|e| format!("error: {e}"))?;
+            }
+            let missing = report.stages.len() - stages;
+            outln!(
+                "pushed {stages} stages of {} / {} to {remote} ({objects} objects uploaded, the rest were there){}",
+                plan.pipeline,
+                plan.variant_label(),
+                if missing > 0 {
+                    format!("; {missing} stages have no local result to push")
+                } else {
+                    String::new()
+                }
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Pull { pipeline, variant } => {
+            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
+            let cache = open_cache(&cli.cache, cli.remote.as_deref())?;
+            let remote = cache.remote().ok_or(NO_REMOTE)?.url().to_string();
+            let (report, _) = run::inspect(&plan, &cache);
+            let (mut stages, mut bytes) = (0, 0);
+            for line in report.stages.iter().filter(|l| l.state == State::Remote) {
+                let key = line
+                    .key
+                    .as_deref()
+                    .expect("a stage on the remote has a key");
+                let fail = |e: crate::cache::CacheError| format!("error: [{}] {e}", line.name);
+                let OnRemote::Whole(m) = cache.fetch_remote(key).map_err(fail)? else {
+                    continue;
+                };
+                for a in m.outputs.values() {
+                    cache.read_artifact(&a.hash).map_err(fail)?;
+                    bytes += a.bytes;
+                }
+                stages += 1;
+            }
+            let stale = report
+                .stages
+                .iter()
+                .filter(|l| !l.state.has_results())
+                .count();
+            outln!(
+                "pulled {stages} stages of {} / {} from {remote} ({:.1} MB, each checked against its hash){}",
+                plan.pipeline,
+                plan.variant_label(),
+                bytes as f64 / 1e6,
+                if stale > 0 {
+                    format!("; {stale} stages are on neither cache")
+                } else {
+                    String::new()
+                }
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Gc {
+            dry_run,
+            keep_last,
+            remote_grace_hours,
+        } => {
             let cache = open_existing_cache(&cli.cache)?;
+            if let Some(hours) = remote_grace_hours {
+                if !(hours >= 0.0 && hours.is_finite()) {
+                    return Err(format!(
+                        "error: --remote-grace-hours {hours} must be zero or more hours"
+                    ));
+                }
+                let cache = with_remote(cache.clone(), cli.remote.as_deref())?;
+                let remote = cache.remote().ok_or(NO_REMOTE)?.url().to_string();
+                let grace = std::time::Duration::from_secs_f64(hours * 3600.0);
+                let r = cache
+                    .gc_remote(dry_run, grace)
+                    .map_err(|e| format!("error: {e}"))?;
+                let verb = if dry_run { "would remove" } else { "removed" };
+                outln!(
+                    "{remote}: {verb} {} objects ({:.1} MB) that none of its {} run records uses; kept {} younger than {hours} h",
+                    r.removed.len(),
+                    r.bytes as f64 / 1e6,
+                    r.runs,
+                    r.young
+                );
+            }
             let r = cache
                 .gc(dry_run, keep_last)
                 .map_err(|e| format!("error: {e}"))?;

@@ -94,18 +94,18 @@ pub(super) fn print_report(report: &Report, wall: Option<f64>) {
             s.reasons.join("; ")
         );
     }
-    let executed = report
-        .stages
-        .iter()
-        .filter(|s| s.state == State::Executed)
-        .count();
-    let cached = report
-        .stages
-        .iter()
-        .filter(|s| s.state == State::Cached)
-        .count();
+    let count = |state: State| report.stages.iter().filter(|s| s.state == state).count();
+    let (executed, cached, remote) = (
+        count(State::Executed),
+        count(State::Cached),
+        count(State::Remote),
+    );
     if let Some(wall) = wall {
-        outln!("{executed} executed, {cached} cached, {wall:.2} s");
+        let remote = match remote {
+            0 => String::new(),
+            n => format!(", {n} from the remote cache"),
+        };
+        outln!("{executed} executed, {cached} cached{remote}, {wall:.2} s");
     }
     let summaries: Vec<_> = report
         .stages
@@ -185,6 +185,9 @@ pub(super) fn made_by(manifest: &crate::cache::Manifest) -> String {
     }
     if let Some(backend) = &manifest.backend {
         line += &format!(", backend {backend}");
+    }
+    if let Some(remote) = &p.fetched_from {
+        line += &format!("; taken from the remote cache {remote}");
     }
     line
 }

@@ -1,0 +1,273 @@
+//! The shared remote cache: a second tier behind the local cache, on S3 (or any
+//! S3-compatible server) or on a folder that several machines see.
+//!
+//! It holds the local cache's layout under its prefix: `artifacts/ab/<hash>.arrow`,
+//! `stages/ab/<key>.json` and `runs/<pipeline>-<file>/<variant>.json`. Artifacts and
+//! manifests are uploaded create-if-absent, artifacts first and the manifest last, so a
+//! manifest on the remote always names artifacts that are there, and two machines that
+//! compute the same stage cannot overwrite each other: the first upload wins and the second
+//! is the same bytes anyway. Nothing read from the remote is trusted: an artifact must hash
+//! to its name before it is stored locally, and a manifest must name only content hashes.
+//!
+//! Credentials and endpoints are read the usual way of S3 clients (`AWS_ACCESS_KEY_ID`,
+//! `AWS_SECRET_ACCESS_KEY`, `AWS_REGION`, `AWS_ENDPOINT` for S3-compatible servers,
+//! `AWS_ALLOW_HTTP=true` for a server without TLS), through the `object_store` crate.
+
+use std::sync::Arc;
+use std::time::{Duration, SystemTime};
+
+use futures_util::TryStreamExt;
+use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
+use object_store::local::LocalFileSystem;
+use object_store::path::Path as StorePath;
+use object_store::{
+    BackoffConfig, ClientConfigKey, ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload,
+    RetryConfig,
+};
+
+/// A remote cache, opened from a URL: `s3://bucket/prefix`, or a folder (`file:///path` or a
+/// plain path).
+pub struct Remote {
+    url: String,
+    store: Arc<dyn ObjectStore>,
+    prefix: String,
+    /// object_store is async; the engine's threads call it through this runtime.
+    runtime: tokio::runtime::Runtime,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("remote cache {url}: {message}")]
+pub struct RemoteError {
+    pub url: String,
+    pub message: String,
+}
+
+/// One object of a listing.
+#[derive(Debug, Clone)]
+pub struct Listed {
+    /// Its name under the remote's prefix (e.g. `stages/ab/<key>.json`).
+    pub name: String,
+    pub bytes: u64,
+    pub modified: SystemTime,
+}
+
+impl Remote {
+    /// Opens the remote at `url`; for S3 this checks nothing on the server yet (the first
+    /// request does).
+    pub fn open(url: &str) -> Result<Remote, RemoteError> {
+        let fail = |message: String| RemoteError {
+            url: url.to_string(),
+            message,
+        };
+        // Stage threads may call it at once: a current-thread runtime lets them, one
+        // driving the sockets for all.
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| fail(format!("cannot start its client: {e}")))?;
+        let (store, prefix): (Arc<dyn ObjectStore>, String) =
+            if let Some(rest) = url.strip_prefix("s3://") {
+                let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+                if bucket.is_empty() {
+                    return Err(fail(
+                        "names no bucket: write it as s3://BUCKET/PREFIX".into(),
+                    ));
+                }
+                // A server that has gone away should fail a run in seconds, not in the
+                // minutes of object_store's default retries.
+                let retry = RetryConfig {
+                    backoff: BackoffConfig {
+                        init_backoff: Duration::from_millis(100),
+                        max_backoff: Duration::from_secs(2),
+                        base: 2.0,
+                    },
+                    max_retries: 3,
+                    retry_timeout: Duration::from_secs(20),
+                };
+                let store = AmazonS3Builder::from_env()
+                    .with_bucket_name(bucket)
+                    .with_retry(retry)
+                    .with_config(
+                        AmazonS3ConfigKey::Client(ClientConfigKey::ConnectTimeout),
+                        "5s",
+                    )
+                    .with_config(AmazonS3ConfigKey::Client(ClientConfigKey::Timeout), "60s")
+                    .build()
+                    .map_err(|e| fail(e.to_string()))?;
+                (Arc::new(store), prefix.trim_matches('/').to_string())
+            } else if url.contains("://") && !url.starts_with("file://") {
+                return Err(fail(
+                    "is neither s3://BUCKET/PREFIX nor a folder (file:///PATH or a path)".into(),
+                ));
+            } else {
+                let folder = std::path::Path::new(url.strip_prefix("file://").unwrap_or(url));
+                std::fs::create_dir_all(folder)
+                    .map_err(|e| fail(format!("cannot create the folder: {e}")))?;
+                let folder = folder
+                    .canonicalize()
+                    .map_err(|e| fail(format!("cannot open the folder: {e}")))?;
+                let store =
+                    LocalFileSystem::new_with_prefix(&folder).map_err(|e| fail(e.to_string()))?;
+                (Arc::new(store), String::new())
+            };
+        Ok(Remote {
+            url: url.to_string(),
+            store,
+            prefix,
+            runtime,
+        })
+    }
+
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    fn path(&self, name: &str) -> StorePath {
+        if self.prefix.is_empty() {
+            StorePath::from(name)
+        } else {
+            StorePath::from(format!("{}/{name}", self.prefix))
+        }
+    }
+
+    fn error(&self, what: &str, name: &str, e: impl std::fmt::Display) -> RemoteError {
+        RemoteError {
+            url: self.url.clone(),
+            message: format!("{what} {name}: {e}"),
+        }
+    }
+
+    /// The object `name`, or `None` if there is none.
+    pub fn get(&self, name: &str) -> Result<Option<Vec<u8>>, RemoteError> {
+        let path = self.path(name);
+        self.runtime.block_on(async {
+            match self.store.get(&path).await {
+                Ok(got) => match got.bytes().await {
+                    Ok(bytes) => Ok(Some(bytes.to_vec())),
+                    Err(e) => Err(self.error("reading", name, e)),
+                },
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(self.error("reading", name, e)),
+            }
+        })
+    }
+
+    /// The size of object `name`, or `None` if there is none.
+    pub fn size(&self, name: &str) -> Result<Option<u64>, RemoteError> {
+        let path = self.path(name);
+        self.runtime.block_on(async {
+            match self.store.head(&path).await {
+                Ok(meta) => Ok(Some(meta.size)),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(self.error("looking up", name, e)),
+            }
+        })
+    }
+
+    /// Uploads `bytes` as `name` unless an object of that name exists; whether it wrote.
+    pub fn put_if_absent(&self, name: &str, bytes: Vec<u8>) -> Result<bool, RemoteError> {
+        let path = self.path(name);
+        let options = PutOptions {
+            mode: PutMode::Create,
+            ..PutOptions::default()
+        };
+        self.runtime.block_on(async {
+            match self
+                .store
+                .put_opts(&path, PutPayload::from(bytes), options)
+                .await
+            {
+                Ok(_) => Ok(true),
+                Err(object_store::Error::AlreadyExists { .. })
+                | Err(object_store::Error::Precondition { .. }) => Ok(false),
+                Err(e) => Err(self.error("uploading", name, e)),
+            }
+        })
+    }
+
+    /// Uploads `bytes` as `name`, replacing what is there (run records only).
+    pub fn put(&self, name: &str, bytes: Vec<u8>) -> Result<(), RemoteError> {
+        let path = self.path(name);
+        self.runtime.block_on(async {
+            self.store
+                .put(&path, PutPayload::from(bytes))
+                .await
+                .map(|_| ())
+                .map_err(|e| self.error("uploading", name, e))
+        })
+    }
+
+    pub fn delete(&self, name: &str) -> Result<(), RemoteError> {
+        let path = self.path(name);
+        self.runtime.block_on(async {
+            match self.store.delete(&path).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(self.error("deleting", name, e)),
+            }
+        })
+    }
+
+    /// Every object under folder `dir` (e.g. `stages`), at any depth.
+    pub fn list(&self, dir: &str) -> Result<Vec<Listed>, RemoteError> {
+        let path = self.path(dir);
+        let skip = if self.prefix.is_empty() {
+            0
+        } else {
+            self.prefix.len() + 1
+        };
+        self.runtime.block_on(async {
+            let metas: Vec<_> = self
+                .store
+                .list(Some(&path))
+                .try_collect()
+                .await
+                .map_err(|e| self.error("listing", dir, e))?;
+            Ok(metas
+                .into_iter()
+                .map(|m| Listed {
+                    name: m.location.as_ref()[skip.min(m.location.as_ref().len())..].to_string(),
+                    bytes: m.size,
+                    modified: SystemTime::UNIX_EPOCH
+                        + Duration::from_secs(m.last_modified.timestamp().max(0) as u64),
+                })
+                .collect())
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_folder_remote_creates_once_lists_and_deletes() {
+        let dir = tempfile::tempdir().unwrap();
+        let remote = Remote::open(dir.path().join("r").to_str().unwrap()).unwrap();
+        assert_eq!(remote.get("stages/ab/x.json").unwrap(), None);
+        assert!(
+            remote
+                .put_if_absent("stages/ab/x.json", b"one".to_vec())
+                .unwrap()
+        );
+        assert!(
+            !remote
+                .put_if_absent("stages/ab/x.json", b"two".to_vec())
+                .unwrap()
+        );
+        assert_eq!(remote.get("stages/ab/x.json").unwrap().unwrap(), b"one");
+        assert_eq!(remote.size("stages/ab/x.json").unwrap(), Some(3));
+        let listed = remote.list("stages").unwrap();
+        assert_eq!(listed.len(), 1);
+        assert_eq!(listed[0].name, "stages/ab/x.json");
+        remote.delete("stages/ab/x.json").unwrap();
+        assert_eq!(remote.size("stages/ab/x.json").unwrap(), None);
+    }
+
+    #[test]
+    fn urls_that_are_not_remotes_are_refused() {
+        for url in ["s3://", "http://example.com/x"] {
+            let e = Remote::open(url).err().expect(url);
+            assert!(e.to_string().contains(url), "{e}");
+        }
+    }
+}
