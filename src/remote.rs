@@ -13,7 +13,7 @@
 //! `AWS_SECRET_ACCESS_KEY`, `AWS_REGION`, `AWS_ENDPOINT` for S3-compatible servers,
 //! `AWS_ALLOW_HTTP=true` for a server without TLS), through the `object_store` crate.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, SystemTime};
 
 use futures_util::TryStreamExt;
@@ -26,9 +26,20 @@ use object_store::{
 };
 
 /// A remote cache, opened from a URL: `s3://bucket/prefix`, or a folder (`file:///path` or a
-/// plain path).
+/// plain path). Its client is built on first use, so a run that finds everything in the
+/// local cache pays nothing for it.
 pub struct Remote {
     url: String,
+    kind: Kind,
+    client: OnceLock<Result<Client, String>>,
+}
+
+enum Kind {
+    S3 { bucket: String, prefix: String },
+    Folder(std::path::PathBuf),
+}
+
+struct Client {
     store: Arc<dyn ObjectStore>,
     prefix: String,
     /// object_store is async; the engine's threads call it through this runtime.
@@ -52,27 +63,55 @@ pub struct Listed {
 }
 
 impl Remote {
-    /// Opens the remote at `url`; for S3 this checks nothing on the server yet (the first
-    /// request does).
+    /// The remote at `url`; nothing is contacted yet (the first request does).
     pub fn open(url: &str) -> Result<Remote, RemoteError> {
-        let fail = |message: String| RemoteError {
-            url: url.to_string(),
-            message,
+        let kind = if let Some(rest) = url.strip_prefix("s3://") {
+            let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+            if bucket.is_empty() {
+                return Err(RemoteError {
+                    url: url.to_string(),
+                    message: "names no bucket: write it as s3://BUCKET/PREFIX".into(),
+                });
+            }
+            Kind::S3 {
+                bucket: bucket.to_string(),
+                prefix: prefix.trim_matches('/').to_string(),
+            }
+        } else if url.contains("://") && !url.starts_with("file://") {
+            return Err(RemoteError {
+                url: url.to_string(),
+                message: "is neither s3://BUCKET/PREFIX nor a folder (file:///PATH or a path)"
+                    .into(),
+            });
+        } else {
+            Kind::Folder(url.strip_prefix("file://").unwrap_or(url).into())
         };
+        Ok(Remote {
+            url: url.to_string(),
+            kind,
+            client: OnceLock::new(),
+        })
+    }
+
+    fn client(&self) -> Result<&Client, RemoteError> {
+        self.client
+            .get_or_init(|| self.connect())
+            .as_ref()
+            .map_err(|message| RemoteError {
+                url: self.url.clone(),
+                message: message.clone(),
+            })
+    }
+
+    fn connect(&self) -> Result<Client, String> {
         // Stage threads may call it at once: a current-thread runtime lets them, one
         // driving the sockets for all.
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
-            .map_err(|e| fail(format!("cannot start its client: {e}")))?;
-        let (store, prefix): (Arc<dyn ObjectStore>, String) =
-            if let Some(rest) = url.strip_prefix("s3://") {
-                let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
-                if bucket.is_empty() {
-                    return Err(fail(
-                        "names no bucket: write it as s3://BUCKET/PREFIX".into(),
-                    ));
-                }
+            .map_err(|e| format!("cannot start its client: {e}"))?;
+        let (store, prefix): (Arc<dyn ObjectStore>, String) = match &self.kind {
+            Kind::S3 { bucket, prefix } => {
                 // A server that has gone away should fail a run in seconds, not in the
                 // minutes of object_store's default retries.
                 let retry = RetryConfig {
@@ -93,25 +132,20 @@ impl Remote {
                     )
                     .with_config(AmazonS3ConfigKey::Client(ClientConfigKey::Timeout), "60s")
                     .build()
-                    .map_err(|e| fail(e.to_string()))?;
-                (Arc::new(store), prefix.trim_matches('/').to_string())
-            } else if url.contains("://") && !url.starts_with("file://") {
-                return Err(fail(
-                    "is neither s3://BUCKET/PREFIX nor a folder (file:///PATH or a path)".into(),
-                ));
-            } else {
-                let folder = std::path::Path::new(url.strip_prefix("file://").unwrap_or(url));
+                    .map_err(|e| e.to_string())?;
+                (Arc::new(store), prefix.clone())
+            }
+            Kind::Folder(folder) => {
                 std::fs::create_dir_all(folder)
-                    .map_err(|e| fail(format!("cannot create the folder: {e}")))?;
+                    .map_err(|e| format!("cannot create the folder: {e}"))?;
                 let folder = folder
                     .canonicalize()
-                    .map_err(|e| fail(format!("cannot open the folder: {e}")))?;
-                let store =
-                    LocalFileSystem::new_with_prefix(&folder).map_err(|e| fail(e.to_string()))?;
+                    .map_err(|e| format!("cannot open the folder: {e}"))?;
+                let store = LocalFileSystem::new_with_prefix(&folder).map_err(|e| e.to_string())?;
                 (Arc::new(store), String::new())
-            };
-        Ok(Remote {
-            url: url.to_string(),
+            }
+        };
+        Ok(Client {
             store,
             prefix,
             runtime,
@@ -122,12 +156,15 @@ impl Remote {
         &self.url
     }
 
-    fn path(&self, name: &str) -> StorePath {
-        if self.prefix.is_empty() {
+    /// The client, and where object `name` is in its store.
+    fn at(&self, name: &str) -> Result<(&Client, StorePath), RemoteError> {
+        let client = self.client()?;
+        let path = if client.prefix.is_empty() {
             StorePath::from(name)
         } else {
-            StorePath::from(format!("{}/{name}", self.prefix))
-        }
+            StorePath::from(format!("{}/{name}", client.prefix))
+        };
+        Ok((client, path))
     }
 
     fn error(&self, what: &str, name: &str, e: impl std::fmt::Display) -> RemoteError {
@@ -139,9 +176,9 @@ impl Remote {
 
     /// The object `name`, or `None` if there is none.
     pub fn get(&self, name: &str) -> Result<Option<Vec<u8>>, RemoteError> {
-        let path = self.path(name);
-        self.runtime.block_on(async {
-            match self.store.get(&path).await {
+        let (client, path) = self.at(name)?;
+        client.runtime.block_on(async {
+            match client.store.get(&path).await {
                 Ok(got) => match got.bytes().await {
                     Ok(bytes) => Ok(Some(bytes.to_vec())),
                     Err(e) => Err(self.error("reading", name, e)),
@@ -154,9 +191,9 @@ impl Remote {
 
     /// The size of object `name`, or `None` if there is none.
     pub fn size(&self, name: &str) -> Result<Option<u64>, RemoteError> {
-        let path = self.path(name);
-        self.runtime.block_on(async {
-            match self.store.head(&path).await {
+        let (client, path) = self.at(name)?;
+        client.runtime.block_on(async {
+            match client.store.head(&path).await {
                 Ok(meta) => Ok(Some(meta.size)),
                 Err(object_store::Error::NotFound { .. }) => Ok(None),
                 Err(e) => Err(self.error("looking up", name, e)),
@@ -166,13 +203,13 @@ impl Remote {
 
     /// Uploads `bytes` as `name` unless an object of that name exists; whether it wrote.
     pub fn put_if_absent(&self, name: &str, bytes: Vec<u8>) -> Result<bool, RemoteError> {
-        let path = self.path(name);
+        let (client, path) = self.at(name)?;
         let options = PutOptions {
             mode: PutMode::Create,
             ..PutOptions::default()
         };
-        self.runtime.block_on(async {
-            match self
+        client.runtime.block_on(async {
+            match client
                 .store
                 .put_opts(&path, PutPayload::from(bytes), options)
                 .await
@@ -187,9 +224,10 @@ impl Remote {
 
     /// Uploads `bytes` as `name`, replacing what is there (run records only).
     pub fn put(&self, name: &str, bytes: Vec<u8>) -> Result<(), RemoteError> {
-        let path = self.path(name);
-        self.runtime.block_on(async {
-            self.store
+        let (client, path) = self.at(name)?;
+        client.runtime.block_on(async {
+            client
+                .store
                 .put(&path, PutPayload::from(bytes))
                 .await
                 .map(|_| ())
@@ -198,9 +236,9 @@ impl Remote {
     }
 
     pub fn delete(&self, name: &str) -> Result<(), RemoteError> {
-        let path = self.path(name);
-        self.runtime.block_on(async {
-            match self.store.delete(&path).await {
+        let (client, path) = self.at(name)?;
+        client.runtime.block_on(async {
+            match client.store.delete(&path).await {
                 Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
                 Err(e) => Err(self.error("deleting", name, e)),
             }
@@ -209,14 +247,14 @@ impl Remote {
 
     /// Every object under folder `dir` (e.g. `stages`), at any depth.
     pub fn list(&self, dir: &str) -> Result<Vec<Listed>, RemoteError> {
-        let path = self.path(dir);
-        let skip = if self.prefix.is_empty() {
+        let (client, path) = self.at(dir)?;
+        let skip = if client.prefix.is_empty() {
             0
         } else {
-            self.prefix.len() + 1
+            client.prefix.len() + 1
         };
-        self.runtime.block_on(async {
-            let metas: Vec<_> = self
+        client.runtime.block_on(async {
+            let metas: Vec<_> = client
                 .store
                 .list(Some(&path))
                 .try_collect()
