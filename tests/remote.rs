@@ -205,75 +205,128 @@ fn an_unreachable_remote_fails_clearly_and_loses_nothing() {
     assert_eq!(p.run(&["--cache", "a", "run", "p.toml"]).code, 0);
 }
 
-/// The same on a real S3-compatible server (moto's server mode, started here). CI installs
-/// it with `.ci/install-s3` and runs `cargo test --test remote -- --ignored`;
-/// `VOLGRASP_TEST_MOTO` names the `moto_server` program.
+/// moto's S3 server on a loopback port, with the bucket `volgrasp-test`.
+struct Moto {
+    program: String,
+    port: u16,
+    child: std::process::Child,
+}
+
+impl Moto {
+    fn start(program: &str, port: u16) -> Moto {
+        let child = std::process::Command::new(program)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {program}: {e}"));
+        let up = (0..100).any(|_| {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+        });
+        let moto = Moto {
+            program: program.to_string(),
+            port,
+            child,
+        };
+        assert!(up, "moto did not start on {}", moto.endpoint());
+        moto.python(&format!(
+            "boto3.client('s3', endpoint_url='{}').create_bucket(Bucket='volgrasp-test')",
+            moto.endpoint()
+        ));
+        moto
+    }
+
+    fn endpoint(&self) -> String {
+        format!("http://127.0.0.1:{}", self.port)
+    }
+
+    /// Runs `code` after `import boto3` in moto's environment (boto3 is its dependency),
+    /// whose requests are signed as volgrasp's are.
+    fn python(&self, code: &str) {
+        let python = Path::new(&self.program).with_file_name("python");
+        let status = std::process::Command::new(&python)
+            .args(["-c", &format!("import boto3; {code}")])
+            .status()
+            .unwrap_or_else(|e| panic!("running {}: {e}", python.display()));
+        assert!(status.success(), "{code}");
+    }
+
+    fn stop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Moto {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// The same on a real S3-compatible server (moto's server mode, started here), and the
+/// server going away between two runs. CI installs moto with `.ci/install-s3` and runs
+/// `cargo test --test remote -- --ignored`; `VOLGRASP_TEST_MOTO` names `moto_server`.
 #[test]
 #[ignore = "needs moto's S3 server: set VOLGRASP_TEST_MOTO to its moto_server (see .ci/install-s3)"]
 fn two_caches_share_an_s3_bucket() {
-    let moto = std::env::var("VOLGRASP_TEST_MOTO").expect("VOLGRASP_TEST_MOTO");
+    let program = std::env::var("VOLGRASP_TEST_MOTO").expect("VOLGRASP_TEST_MOTO");
     let port = {
         let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         listener.local_addr().unwrap().port()
     };
-    let mut server = std::process::Command::new(&moto)
-        .args(["-H", "127.0.0.1", "-p", &port.to_string()])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("starting {moto}: {e}"));
     let endpoint = format!("http://127.0.0.1:{port}");
-    let up = (0..100).any(|_| {
-        std::thread::sleep(std::time::Duration::from_millis(100));
-        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
-    });
-    assert!(up, "moto did not start on {endpoint}");
-    let env = [
+    for (k, v) in [
         ("AWS_ENDPOINT", endpoint.as_str()),
         ("AWS_ALLOW_HTTP", "true"),
         ("AWS_ACCESS_KEY_ID", "test"),
         ("AWS_SECRET_ACCESS_KEY", "test"),
         ("AWS_REGION", "us-east-1"),
-    ];
-    for (k, v) in env {
-        // SAFETY: set before any thread of this test reads the environment; the binary
-        // under test inherits it.
+    ] {
+        // SAFETY: set before this test starts a thread; the binary under test inherits it.
         unsafe { std::env::set_var(k, v) };
     }
-    let created = std::process::Command::new(Path::new(&moto).with_file_name("python"))
-        .args([
-            "-c",
-            &format!(
-                "import boto3; boto3.client('s3', endpoint_url='{endpoint}').create_bucket(Bucket='volgrasp-test')"
-            ),
-        ])
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
+    let mut moto = Moto::start(&program, port);
     let p = Project::new();
-    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        assert!(created, "could not create the bucket on {endpoint}");
-        let remote = "s3://volgrasp-test/cache";
-        // Objects are replaced behind volgrasp's back with boto3 (moto's own dependency,
-        // in its environment), signed as volgrasp's requests are.
-        let python = Path::new(&moto).with_file_name("python");
-        two_machines_share_one_remote(&p, remote, |name, bytes| {
-            let file = p.write("overwrite.bin", "");
-            std::fs::write(&file, bytes).unwrap();
-            let script = format!(
-                "import boto3; boto3.client('s3', endpoint_url='{endpoint}').upload_file('{}', 'volgrasp-test', 'cache/{name}')",
-                file.display()
-            );
-            let status = std::process::Command::new(&python)
-                .args(["-c", &script])
-                .status()
-                .unwrap();
-            assert!(status.success(), "overwriting {name} on {endpoint}");
-        });
-        concurrent_runs_share_one_remote(&p, remote);
-    }));
-    let _ = server.kill();
-    if let Err(panic) = outcome {
-        std::panic::resume_unwind(panic);
-    }
+    let remote = "s3://volgrasp-test/cache";
+    two_machines_share_one_remote(&p, remote, |name, bytes| {
+        let file = p.write("overwrite.bin", "");
+        std::fs::write(&file, bytes).unwrap();
+        moto.python(&format!(
+            "boto3.client('s3', endpoint_url='{endpoint}').upload_file('{}', 'volgrasp-test', 'cache/{name}')",
+            file.display()
+        ));
+    });
+    concurrent_runs_share_one_remote(&p, remote);
+
+    // The server goes away: a stage that must look it up fails, naming it, and the local
+    // cache stays whole; once a server answers again (an empty one: moto keeps nothing),
+    // the rerun goes on from the local results and uploads the new one.
+    moto.stop();
+    p.write(
+        "more.toml",
+        &format!("{SMALL}\n[stage.more]\nkind = \"split\"\nin = {{ objects = \"objects\" }}\ntest_fraction = 0.5\n"),
+    );
+    let down = run(&p, "a", remote, &["run", "more.toml"]);
+    assert_ne!(down.code, 0);
+    assert!(
+        down.stderr
+            .contains("remote cache s3://volgrasp-test/cache"),
+        "{}",
+        down.stderr
+    );
+    assert!(
+        down.stderr.contains("local cache is intact"),
+        "{}",
+        down.stderr
+    );
+    assert_eq!(p.run(&["--cache", "a", "verify"]).code, 0);
+    let _moto = Moto::start(&program, port);
+    let back = run(&p, "a", remote, &["run", "more.toml", "--json"]);
+    assert_eq!(back.code, 0, "{}", back.stderr);
+    assert_eq!(back.state("more"), "executed");
+    assert_eq!(back.state("scans"), "cached");
+    // The new server has only what was computed since: `push` gives it the rest.
+    assert_eq!(run(&p, "a", remote, &["push", "more.toml"]).code, 0);
+    run(&p, "g", remote, &["status", "more.toml", "--json"]).assert_all("remote");
 }
