@@ -46,17 +46,9 @@ fn two_machines_share_one_remote(p: &Project, remote: &str, overwrite: impl Fn(&
     assert_eq!(files_under(&p.path("b/artifacts")).len(), 1);
     assert_eq!(p.run(&["--cache", "b", "verify"]).code, 0);
 
-    // A third machine whose remote copy of the scans is corrupt: the stage that reads
-    // them detects it, the scans are computed again, uploaded whole, and used.
-    let scans = first.json()["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "scans")
-        .unwrap()["key"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    // A third machine whose remote copy of the scans is truncated: the lookup sees it, and
+    // the scans are computed again, uploaded whole, and used.
+    let scans = first.key("scans");
     let manifest = p.path(&format!("a/stages/{}/{scans}.json", &scans[..2]));
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(manifest).unwrap()).unwrap();

@@ -525,15 +525,7 @@ fn grasp_training_resumes_from_the_tasks_it_finished() {
     p.write("p.toml", &pipeline);
     let whole = p.run(&["--cache", "a", "run", "p.toml", "refine", "--json"]);
     assert_eq!(whole.code, 0, "{}", whole.stderr);
-    let key = whole.json()["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "refine")
-        .unwrap()["key"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let key = whole.key("refine");
     let show = |cache: &str, output: &str| -> Vec<serde_json::Value> {
         let r = p.run(&[
             "--cache", cache, "show", "p.toml", "refine", "--output", output, "--format", "json",

@@ -47,6 +47,19 @@ impl Ran {
             .collect()
     }
 
+    /// The cache key of `stage` in a `--json` run or status.
+    pub fn key(&self, stage: &str) -> String {
+        self.json()["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == stage)
+            .unwrap_or_else(|| panic!("no stage {stage}"))["key"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    }
+
     pub fn state(&self, stage: &str) -> String {
         self.states()
             .into_iter()
