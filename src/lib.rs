@@ -15,6 +15,7 @@ pub mod registry;
 pub mod remote;
 pub mod report;
 pub mod run;
+pub mod slurm;
 mod tables;
 
 pub use registry::Registry;

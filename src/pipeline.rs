@@ -22,7 +22,7 @@ use std::sync::Arc;
 
 use petgraph::graph::DiGraph;
 use toml::de::{DeTable, DeValue};
-use volgrasp_api::DynStage;
+use volgrasp_api::{DynStage, Resources};
 
 use crate::diagnostic::Diagnostic;
 use crate::registry::Registry;
@@ -73,6 +73,8 @@ pub struct StageDecl {
     pub kind_span: Span,
     pub inputs: Vec<InputDecl>,
     pub params: BTreeMap<String, Param>,
+    /// `resources = { … }`, overriding the kind's (never part of the key).
+    pub resources: Option<(toml::Value, Span)>,
 }
 
 #[derive(Debug, Clone)]
@@ -196,6 +198,29 @@ pub struct PlannedStage {
     /// (slot, index of the producing stage in [`Plan::stages`], output name)
     pub inputs: Vec<(String, usize, String)>,
     pub stage: Arc<dyn DynStage>,
+    /// What an executor that runs stages elsewhere gives it (`--executor slurm`).
+    pub resources: Resources,
+}
+
+/// `written` (a TOML table of some of the fields) over the kind's `defaults`.
+fn resources_over(defaults: Resources, written: &toml::Value) -> Result<Resources, String> {
+    let toml::Value::Table(written) = written else {
+        return Err(format!("must be a table, not {}", type_name(written)));
+    };
+    let mut merged = match toml::Value::try_from(defaults) {
+        Ok(toml::Value::Table(t)) => t,
+        _ => unreachable!("resources serialize to a table"),
+    };
+    for (key, value) in written {
+        merged.insert(key.clone(), value.clone());
+    }
+    let r: Resources = toml::Value::Table(merged)
+        .try_into()
+        .map_err(|e: toml::de::Error| e.message().to_string())?;
+    if !(r.memory_gb > 0.0 && r.memory_gb.is_finite()) || r.cpus == 0 || r.time_minutes == 0 {
+        return Err("`cpus`, `memory_gb` and `time_minutes` must be positive".into());
+    }
+    Ok(r)
 }
 
 /// A param value as a person wrote it: an `f32` param holding 0.4 is stored as the f64
@@ -514,6 +539,7 @@ impl PipelineFile {
                     kind_span: name_span.clone(),
                     inputs: Vec::new(),
                     params: BTreeMap::new(),
+                    resources: None,
                 };
                 for (key, value) in fields {
                     let (kspan, vspan) = spans_of(st, key).unwrap_or_default();
@@ -525,6 +551,7 @@ impl PipelineFile {
                             }
                             v => errors.push(diag(vspan, format!("`kind` must be a string naming a stage kind, not {}", type_name(v)))),
                         },
+                        "resources" => decl.resources = Some((value.clone(), vspan)),
                         "in" => match (value, subtable(st, "in")) {
                             (toml::Value::Table(inputs), Some(in_table)) => {
                                 for (slot, reference) in inputs {
@@ -953,6 +980,19 @@ impl PipelineFile {
                 }
                 inputs.push((input.slot.clone(), from, output));
             }
+            let resources = match &decl.resources {
+                None => kind.resources(),
+                Some((value, span)) => match resources_over(kind.resources(), value) {
+                    Ok(r) => r,
+                    Err(why) => {
+                        errors.push(
+                            self.diag(span.clone(), format!("`resources` of stage `{}`: {why}", decl.name))
+                                .help("write resources = { job = true, cpus = 4, memory_gb = 16.0, gpus = 0, time_minutes = 120 } (any of these keys)"),
+                        );
+                        continue;
+                    }
+                },
+            };
             planned.push((
                 decl,
                 PlannedStage {
@@ -961,6 +1001,7 @@ impl PipelineFile {
                     params,
                     inputs,
                     stage: kind.clone(),
+                    resources,
                 },
             ));
         }

@@ -14,6 +14,7 @@ use volgrasp_api::{Context, Inputs, StageError};
 use crate::cache::{Cache, CacheError, InputRef, Manifest, OnRemote, RunRecord};
 use crate::pipeline::{Plan, PlannedStage};
 use crate::progress::Reporter;
+use crate::slurm::Slurm;
 
 /// Everything a stage's cache key is made of.
 #[derive(Debug, Clone, Serialize)]
@@ -408,6 +409,7 @@ impl Drop for Cores<'_> {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn execute(
     plan: &Plan,
     index: usize,
@@ -417,6 +419,7 @@ fn execute(
     reporter: &Reporter,
     cancel: &AtomicBool,
     budget: &CpuBudget,
+    slurm: Option<&Slurm>,
 ) -> Outcome {
     let stage = &plan.stages[index];
     let (parts, refs) = match key_parts(plan, stage, upstream, cache) {
@@ -491,6 +494,12 @@ fn execute(
         }
     }
 
+    if let Some(slurm) = slurm.filter(|_| stage.resources.job) {
+        // The worker takes the stage's lock and commits the result itself.
+        drop(_lock);
+        drop(inputs);
+        return run_as_job(slurm, plan, stage, &key, cache, reporter, cancel, why);
+    }
     reporter.line(&format!(
         "[{}] running ({}): {}",
         stage.name,
@@ -592,6 +601,82 @@ fn stage_log(stage: &PlannedStage, manifest: &Manifest, lines: &[String]) -> Str
     out
 }
 
+/// Runs `stage` as a Slurm job and waits for it; Ctrl-C cancels the job.
+#[allow(clippy::too_many_arguments)]
+fn run_as_job(
+    slurm: &Slurm,
+    plan: &Plan,
+    stage: &PlannedStage,
+    key: &str,
+    cache: &Cache,
+    reporter: &Reporter,
+    cancel: &AtomicBool,
+    why: Vec<String>,
+) -> Outcome {
+    let job = match slurm.submit(plan, stage, key) {
+        Ok(job) => job,
+        Err(e) => return Outcome::Failed(e),
+    };
+    let r = &stage.resources;
+    reporter.line(&format!(
+        "[{}] submitted ({}) as Slurm job {} ({} CPUs, {} GB, {} min{}): {}",
+        stage.name,
+        &key[..8],
+        job.id,
+        r.cpus,
+        r.memory_gb,
+        r.time_minutes,
+        if r.gpus > 0 {
+            format!(", {} GPUs", r.gpus)
+        } else {
+            String::new()
+        },
+        why.join("; ")
+    ));
+    let started = Instant::now();
+    let mut last = String::new();
+    loop {
+        if cancel.load(Ordering::SeqCst) {
+            slurm.cancel(&job);
+            reporter.line(&format!("[{}] cancelled Slurm job {}", stage.name, job.id));
+            return Outcome::Interrupted {
+                key: key.to_string(),
+                error: StageError::Cancelled,
+            };
+        }
+        match slurm.state(&job) {
+            Ok(Some(state)) => {
+                if state != last {
+                    reporter.line(&format!("[{}] Slurm job {} is {state}", stage.name, job.id));
+                    last = state;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(300));
+            }
+            Ok(None) => break,
+            Err(e) => return Outcome::Failed(e),
+        }
+    }
+    match cache.manifest(key).filter(|m| cache.outputs_present(m)) {
+        Some(m) => {
+            reporter.line(&format!(
+                "[{}] done in {:.2} s as Slurm job {} ({:.2} s computing)",
+                stage.name,
+                started.elapsed().as_secs_f64(),
+                job.id,
+                m.seconds
+            ));
+            let report = StageReport::of(stage, key, State::Executed, &m, why);
+            Outcome::Done(Box::new(m), report)
+        }
+        None => Outcome::Failed(format!(
+            "Slurm job {} ended without a result; the end of its log {}:\n{}",
+            job.id,
+            job.log.display(),
+            slurm.log_tail(&job, 12)
+        )),
+    }
+}
+
 /// What a stage found in the cache reports, saying its stored warnings again, briefly.
 fn cached_outcome(
     stage: &PlannedStage,
@@ -658,12 +743,14 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 
 /// Runs `plan` on `cache` with up to `jobs` stages at once. Stages whose key is in the
 /// cache are not run; a corrupt or missing input is set aside and its producer rerun.
+/// With `slurm`, stages whose resources ask for a job run as Slurm jobs.
 pub fn run(
     plan: &Plan,
     cache: &Cache,
     jobs: usize,
     reporter: &Reporter,
     cancel: &AtomicBool,
+    slurm: Option<&Slurm>,
 ) -> Result<Report, RunError> {
     let _shared = cache.lock_shared()?;
     let previous = cache.read_run(&plan.pipeline, &record_file(plan), plan.variant_label());
@@ -723,6 +810,7 @@ pub fn run(
                         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
                             execute(
                                 plan, i, &upstream, cache, previous, reporter, cancel, budget,
+                                slurm,
                             )
                         }))
                         .unwrap_or_else(|panic| Outcome::Failed(panic_message(&*panic)));

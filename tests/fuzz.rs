@@ -219,7 +219,15 @@ fn filled_cache() -> (Project, Vec<std::path::PathBuf>) {
         .plan(&registry, None)
         .unwrap();
     let cache = Cache::open(&p.path("cache")).unwrap();
-    run::run(&plan, &cache, 2, &Reporter::new(), &AtomicBool::new(false)).unwrap();
+    run::run(
+        &plan,
+        &cache,
+        2,
+        &Reporter::new(),
+        &AtomicBool::new(false),
+        None,
+    )
+    .unwrap();
     let files = walkdir::WalkDir::new(p.path("cache"))
         .into_iter()
         .flatten()
@@ -254,7 +262,14 @@ fn damaged_cache_files_are_found_by_verify_and_never_used() {
             let cache = Cache::open_existing(&p.path("cache")).unwrap();
             let _ = cache.verify(false);
             // A rerun never trusts the damaged file: it recomputes or fails cleanly.
-            let _ = run::run(&plan, &cache, 2, &Reporter::new(), &AtomicBool::new(false));
+            let _ = run::run(
+                &plan,
+                &cache,
+                2,
+                &Reporter::new(),
+                &AtomicBool::new(false),
+                None,
+            );
             let _ = cache.gc(true, 1);
             let _ = cache.verify(true);
             std::fs::write(&files[i], &originals[i]).unwrap();
@@ -268,7 +283,15 @@ fn damaged_cache_files_are_found_by_verify_and_never_used() {
     // After all that damage, repaired and rerun, the cache is whole again.
     let cache = Cache::open_existing(&p.path("cache")).unwrap();
     let _ = cache.verify(true);
-    run::run(&plan, &cache, 2, &Reporter::new(), &AtomicBool::new(false)).unwrap();
+    run::run(
+        &plan,
+        &cache,
+        2,
+        &Reporter::new(),
+        &AtomicBool::new(false),
+        None,
+    )
+    .unwrap();
     let report = cache.verify(false).unwrap();
     assert!(report.bad.is_empty(), "{:?}", report.bad);
 }

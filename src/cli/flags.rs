@@ -28,8 +28,25 @@ pub(super) struct Cli {
     /// they are computed, and what is computed is uploaded.
     #[arg(long, global = true, env = "VOLGRASP_REMOTE", value_name = "URL")]
     pub(super) remote: Option<String>,
+    /// Where stages compute: `local` (default), or `slurm`: stages whose resources ask for
+    /// a job (trainings, long evaluations; `resources = { job = … }` per stage) are
+    /// submitted with sbatch, on this cache, which every node must see.
+    #[arg(
+        long,
+        global = true,
+        env = "VOLGRASP_EXECUTOR",
+        value_enum,
+        default_value = "local"
+    )]
+    pub(super) executor: ExecutorKind,
     #[command(subcommand)]
     pub(super) command: Command,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub(super) enum ExecutorKind {
+    Local,
+    Slurm,
 }
 
 #[derive(Clone, Copy, ValueEnum)]

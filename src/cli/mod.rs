@@ -17,11 +17,12 @@ use crate::progress::Reporter;
 use crate::registry::Registry;
 use crate::remote::Remote;
 use crate::run::{self, Report, RunError, State};
+use crate::slurm::Slurm;
 
 mod flags;
 mod print;
 
-use flags::{Cli, Command, RowFormat};
+use flags::{Cli, Command, ExecutorKind, RowFormat};
 use print::{
     dag, made_by, preview, print_report, print_status, to_csv, to_json_rows, with_output_paths,
 };
@@ -104,6 +105,12 @@ fn jobs_or_default(jobs: Option<usize>) -> usize {
 
 fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
     let settings = Settings::parse(&cli.set).map_err(|e| e.to_string())?;
+    let slurm = match cli.executor {
+        ExecutorKind::Local => None,
+        ExecutorKind::Slurm => {
+            Some(Slurm::new(&cli.cache, cli.remote.as_deref()).map_err(|e| format!("error: {e}"))?)
+        }
+    };
     match cli.command {
         Command::Run {
             pipeline,
@@ -129,7 +136,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 return Ok(ExitCode::SUCCESS);
             }
             let cache = open_cache(&cli.cache, cli.remote.as_deref())?;
-            let (code, report) = run_one(&plan, &cache, jobs_or_default(jobs), json)?;
+            let (code, report) =
+                run_one(&plan, &cache, jobs_or_default(jobs), json, slurm.as_ref())?;
             if let Some(report) = report.filter(|_| !json) {
                 refresh_report(&file, &full, &report, &cache, registry);
             }
@@ -232,6 +240,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                     jobs_or_default(jobs),
                     &reporter,
                     cancel_flag(),
+                    slurm.as_ref(),
                 ) {
                     Ok(r) => reports.push(r),
                     Err(e) => return Err(run_error(e)),
@@ -278,7 +287,22 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
-            print_status(&run::status(&plan, &cache), json, &cli.cache, false);
+            let mut report = run::status(&plan, &cache);
+            if let Some(slurm) = &slurm {
+                let jobs = slurm.queued().map_err(|e| format!("error: {e}"))?;
+                for line in &mut report.stages {
+                    let Some(key) = &line.key else { continue };
+                    let name = Slurm::job_name(&line.name, key);
+                    for (id, state) in jobs
+                        .iter()
+                        .filter(|(_, n, _)| *n == name)
+                        .map(|(i, _, s)| (i, s))
+                    {
+                        line.reasons.push(format!("Slurm job {id} is {state}"));
+                    }
+                }
+            }
+            print_status(&report, json, &cli.cache, false);
             Ok(ExitCode::SUCCESS)
         }
         Command::Check { pipeline } => {
@@ -718,10 +742,11 @@ fn run_one(
     cache: &Cache,
     jobs: usize,
     json: bool,
+    slurm: Option<&Slurm>,
 ) -> Result<(ExitCode, Option<Report>), String> {
     let reporter = Reporter::new();
     let started = std::time::Instant::now();
-    match run::run(plan, cache, jobs, &reporter, cancel_flag()) {
+    match run::run(plan, cache, jobs, &reporter, cancel_flag(), slurm) {
         Ok(report) => {
             if json {
                 outln!(

@@ -181,6 +181,9 @@ pub trait Stage: Send + Sync + 'static {
     const OUTPUTS: &'static [Slot];
     /// The numbers `volgrasp compare` puts side by side across variants (default: none).
     const HEADLINES: &'static [Headline] = &[];
+    /// What it needs from a machine, for executors that run stages elsewhere
+    /// (`--executor slurm`); pipelines may override it per stage. Never part of a key.
+    const RESOURCES: Resources = Resources::LIGHT;
 
     /// Checks beyond what the types say (ranges, combinations). Runs before any stage runs.
     fn validate(&self, _params: &Self::Params) -> Result<(), ParamError> {
@@ -222,6 +225,37 @@ pub trait Stage: Send + Sync + 'static {
     }
 }
 
+/// What a stage needs from a machine (see [`Stage::RESOURCES`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Resources {
+    /// Worth a job of its own on a cluster, where starting one takes seconds; a light
+    /// stage runs in the process that drives the pipeline.
+    pub job: bool,
+    pub cpus: u32,
+    pub memory_gb: f64,
+    pub gpus: u32,
+    pub time_minutes: u32,
+}
+
+impl Resources {
+    pub const LIGHT: Resources = Resources {
+        job: false,
+        cpus: 1,
+        memory_gb: 2.0,
+        gpus: 0,
+        time_minutes: 60,
+    };
+    /// Trainings and long evaluations.
+    pub const HEAVY: Resources = Resources {
+        job: true,
+        cpus: 2,
+        memory_gb: 8.0,
+        gpus: 0,
+        time_minutes: 24 * 60,
+    };
+}
+
 /// The object-safe face of a [`Stage`], which the engine's registry holds.
 /// Params travel as canonical JSON (sorted keys, defaults filled in).
 pub trait DynStage: Send + Sync {
@@ -231,6 +265,7 @@ pub trait DynStage: Send + Sync {
     fn inputs(&self) -> &'static [Slot];
     fn outputs(&self) -> &'static [Slot];
     fn headlines(&self) -> &'static [Headline];
+    fn resources(&self) -> Resources;
     /// The params with every default filled in.
     fn default_params(&self) -> serde_json::Value;
     /// Type-checks `raw` (the stage's table less `kind` and `in`) and fills in defaults.
@@ -272,6 +307,9 @@ impl<S: Stage> DynStage for S {
     }
     fn headlines(&self) -> &'static [Headline] {
         S::HEADLINES
+    }
+    fn resources(&self) -> Resources {
+        S::RESOURCES
     }
     fn default_params(&self) -> serde_json::Value {
         serde_json::to_value(S::Params::default()).expect("params serialize to JSON")

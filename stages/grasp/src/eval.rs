@@ -177,6 +177,7 @@ pub(crate) fn best_matches(
 impl Stage for GraspEval {
     type Params = EvalParams;
     const KIND: &'static str = "grasp.eval";
+    const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
     // 2: the SDH stands back from the human palm, presses with a straight finger, and
     // closes until its fingers touch.
     const VERSION: u32 = 2;

@@ -50,6 +50,7 @@ pub struct Reconstruct;
 impl Stage for Reconstruct {
     type Params = ReconstructParams;
     const KIND: &'static str = "reconstruct";
+    const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
     const VERSION: u32 = 2;
     const DOC: &'static str = "Reconstructs each held-out object from 1..n of its partial views with a trained generator: occupancy probabilities and the thresholded grid, as a `reconstructions` table.";
     const INPUTS: &'static [Slot] = &[

@@ -145,6 +145,7 @@ pub struct RganTrain;
 impl Stage for RganTrain {
     type Params = TrainParams;
     const KIND: &'static str = "rgan.train";
+    const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
     // 3: keeps the generator of the best validation epoch. 4: the observation channels'
     // output weights start from the carved hull.
     const VERSION: u32 = 4;
