@@ -432,6 +432,16 @@ impl Cache {
             .join(format!("{key}.log"))
     }
 
+    /// Where a Slurm job computing `key` writes its output (`--executor slurm`); `gc`
+    /// keeps it while it keeps the result, as the stage's log.
+    pub fn job_log_path(&self, key: &str) -> PathBuf {
+        debug_assert!(is_hash(key), "log name {key:?} is not a hash");
+        self.root
+            .join("logs")
+            .join("slurm")
+            .join(format!("{key}.out"))
+    }
+
     /// The folder where the stage computing `key` keeps checkpoints across interrupted runs.
     pub fn checkpoint_dir(&self, key: &str) -> PathBuf {
         self.root.join("checkpoints").join(key)

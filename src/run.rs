@@ -613,7 +613,7 @@ fn run_as_job(
     cancel: &AtomicBool,
     why: Vec<String>,
 ) -> Outcome {
-    let job = match slurm.submit(plan, stage, key) {
+    let job = match slurm.submit(plan, stage, key, &cache.job_log_path(key)) {
         Ok(job) => job,
         Err(e) => return Outcome::Failed(e),
     };

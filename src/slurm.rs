@@ -42,14 +42,23 @@ impl Slurm {
         })
     }
 
-    /// Submits `stage` of `plan` (cache key `key`) as a job of its own.
-    pub fn submit(&self, plan: &Plan, stage: &PlannedStage, key: &str) -> Result<Job, String> {
+    /// Submits `stage` of `plan` (cache key `key`) as a job of its own, writing its output
+    /// to `log`.
+    pub fn submit(
+        &self,
+        plan: &Plan,
+        stage: &PlannedStage,
+        key: &str,
+        log: &Path,
+    ) -> Result<Job, String> {
         let file = std::fs::canonicalize(&plan.file)
             .map_err(|e| format!("cannot name the pipeline {}: {e}", plan.file.display()))?;
-        let logs = self.cache.join("logs").join("slurm");
-        std::fs::create_dir_all(&logs)
-            .map_err(|e| format!("cannot create {}: {e}", logs.display()))?;
-        let log = logs.join(format!("{key}.out"));
+        let log = std::path::absolute(log)
+            .map_err(|e| format!("cannot name the job's log {}: {e}", log.display()))?;
+        if let Some(folder) = log.parent() {
+            std::fs::create_dir_all(folder)
+                .map_err(|e| format!("cannot create {}: {e}", folder.display()))?;
+        }
         // `--executor local`: the job inherits this environment, VOLGRASP_EXECUTOR included.
         let mut worker = vec![
             quoted(&self.program.to_string_lossy()),
