@@ -253,7 +253,7 @@ impl From<crate::remote::RemoteError> for CacheError {
 #[derive(Debug)]
 pub enum OnRemote {
     /// Its manifest, and every output it names.
-    Whole(Manifest),
+    Whole(Box<Manifest>),
     /// A manifest, but not whole: why (the stage is computed, and replaces it).
     Damaged(String),
     Absent,
@@ -614,7 +614,7 @@ impl Cache {
     /// also when the remote does not answer.
     pub fn remote_manifest(&self, key: &str) -> Option<Manifest> {
         match self.find_remote(key) {
-            Ok(OnRemote::Whole(m)) => Some(m),
+            Ok(OnRemote::Whole(m)) => Some(*m),
             _ => None,
         }
     }
@@ -649,7 +649,7 @@ impl Cache {
                 )));
             }
         }
-        Ok(OnRemote::Whole(manifest))
+        Ok(OnRemote::Whole(Box::new(manifest)))
     }
 
     /// Uploads the outputs of `manifest`, then the manifest, each only if absent there.

@@ -461,7 +461,7 @@ fn execute(
                     stage.name,
                     &key[..8]
                 ));
-                return cached_outcome(stage, &key, m, reporter, State::Remote);
+                return cached_outcome(stage, &key, *m, reporter, State::Remote);
             }
             Ok(OnRemote::Damaged(why)) => reporter.line(&format!(
                 "warning: [{}] {why}: computing it again",
