@@ -65,7 +65,12 @@ pub struct Listed {
 impl Remote {
     /// The remote at `url`; nothing is contacted yet (the first request does).
     pub fn open(url: &str) -> Result<Remote, RemoteError> {
-        let kind = if let Some(rest) = url.strip_prefix("s3://") {
+        let kind = if url.trim().is_empty() {
+            return Err(RemoteError {
+                url: url.to_string(),
+                message: "is empty: give s3://BUCKET/PREFIX or a folder".into(),
+            });
+        } else if let Some(rest) = url.strip_prefix("s3://") {
             let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
             if bucket.is_empty() {
                 return Err(RemoteError {
@@ -303,7 +308,7 @@ mod tests {
 
     #[test]
     fn urls_that_are_not_remotes_are_refused() {
-        for url in ["s3://", "http://example.com/x"] {
+        for url in ["s3://", "http://example.com/x", " "] {
             let e = Remote::open(url).err().expect(url);
             assert!(e.to_string().contains(url), "{e}");
         }
