@@ -322,3 +322,16 @@ fn two_caches_share_an_s3_bucket() {
     assert_eq!(run(&p, "a", remote, &["push", "more.toml"]).code, 0);
     run(&p, "g", remote, &["status", "more.toml", "--json"]).assert_all("remote");
 }
+
+#[test]
+fn a_report_written_into_a_new_cache_leaves_a_cache_there() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    let remote = p.path("shared");
+    let remote = remote.to_str().unwrap();
+    assert_eq!(run(&p, "a", remote, &["run", "p.toml"]).code, 0);
+    let report = run(&p, "b", remote, &["report", "p.toml"]);
+    assert_eq!(report.code, 0, "{}", report.stderr);
+    assert_eq!(p.run(&["--cache", "b", "verify"]).code, 0);
+    run(&p, "b", remote, &["run", "p.toml", "--json"]).assert_all("remote");
+}

@@ -149,7 +149,12 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             out,
         } => {
             let (file, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
-            let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
+            // Written into the cache, the report needs the cache to exist (a new folder
+            // holding only a report would not be one).
+            let cache = match out {
+                Some(_) => open_read_only_cache(&cli.cache, cli.remote.as_deref())?,
+                None => open_cache(&cli.cache, cli.remote.as_deref())?,
+            };
             let dir = out.unwrap_or_else(|| cache.report_dir(&plan.pipeline, plan.variant_label()));
             let written = write_report(&file, &plan, &cache, registry, &dir)
                 .map_err(|e| format!("error: {e}"))?;
