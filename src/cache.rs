@@ -259,14 +259,6 @@ pub enum OnRemote {
     Absent,
 }
 
-/// Where a stage's result is, for `status` with a remote.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Location {
-    Local,
-    Remote,
-    Missing,
-}
-
 impl Cache {
     /// The cache at `root`, created if absent. A folder that holds other things and is not
     /// a volgrasp cache is refused rather than filled.
@@ -635,21 +627,33 @@ impl Cache {
                 "the remote's {name} is not a manifest volgrasp wrote"
             )));
         };
+        if let Some((output, size)) = self.unreadable_output(&manifest, remote)? {
+            let found = size.map_or("missing".to_string(), |n| format!("{n} bytes"));
+            return Ok(OnRemote::Damaged(format!(
+                "the remote's copy of output `{output}` is truncated or corrupt ({found}, not {} bytes)",
+                manifest.outputs[&output].bytes
+            )));
+        }
+        Ok(OnRemote::Whole(Box::new(manifest)))
+    }
+
+    /// The first output of `manifest` that is neither here nor whole on `remote`, with the
+    /// size the remote has of it.
+    fn unreadable_output(
+        &self,
+        manifest: &Manifest,
+        remote: &Remote,
+    ) -> Result<Option<(String, Option<u64>)>, CacheError> {
         for (output, a) in &manifest.outputs {
-            let local = fs::metadata(self.artifact_path(&a.hash)).is_ok_and(|m| m.len() == a.bytes);
-            if local {
+            if self.artifact_here(a) {
                 continue;
             }
             let size = remote.size(&artifact_name(&a.hash))?;
             if size != Some(a.bytes) {
-                let found = size.map_or("missing".to_string(), |n| format!("{n} bytes"));
-                return Ok(OnRemote::Damaged(format!(
-                    "the remote's copy of output `{output}` is truncated or corrupt ({found}, not {} bytes)",
-                    a.bytes
-                )));
+                return Ok(Some((output.clone(), size)));
             }
         }
-        Ok(OnRemote::Whole(Box::new(manifest)))
+        Ok(None)
     }
 
     /// Uploads the outputs of `manifest`, then the manifest, each only if absent there.
@@ -766,24 +770,6 @@ impl Cache {
         Ok(report)
     }
 
-    /// Where the result of `manifest` is: here, only on the remote, or nowhere whole.
-    pub fn location(&self, manifest: &Manifest) -> Location {
-        if self.outputs_here(manifest) {
-            return Location::Local;
-        }
-        let on_remote = self.remote.as_ref().is_some_and(|remote| {
-            manifest
-                .outputs
-                .values()
-                .all(|a| remote.size(&artifact_name(&a.hash)).ok().flatten() == Some(a.bytes))
-        });
-        if on_remote {
-            Location::Remote
-        } else {
-            Location::Missing
-        }
-    }
-
     /// The manifest of stage `key`, if it exists, parses and names only content hashes. A
     /// manifest that does not is treated as absent (the stage recomputes and rewrites it).
     pub fn manifest(&self, key: &str) -> Option<Manifest> {
@@ -799,14 +785,15 @@ impl Cache {
     /// Whether every output of `manifest` can be read: on disk at its recorded size (cheap:
     /// no hashing, which happens when an artifact is read), or on the remote.
     pub fn outputs_present(&self, manifest: &Manifest) -> bool {
-        self.location(manifest) != Location::Missing
+        match &self.remote {
+            None => manifest.outputs.values().all(|a| self.artifact_here(a)),
+            Some(remote) => matches!(self.unreadable_output(manifest, remote), Ok(None)),
+        }
     }
 
-    fn outputs_here(&self, manifest: &Manifest) -> bool {
-        manifest
-            .outputs
-            .values()
-            .all(|a| fs::metadata(self.artifact_path(&a.hash)).is_ok_and(|m| m.len() == a.bytes))
+    /// Whether artifact `a` is on disk at its recorded size.
+    fn artifact_here(&self, a: &ArtifactRef) -> bool {
+        fs::metadata(self.artifact_path(&a.hash)).is_ok_and(|m| m.len() == a.bytes)
     }
 
     pub fn write_manifest(&self, manifest: &Manifest) -> Result<(), CacheError> {
