@@ -11,7 +11,7 @@ use std::sync::atomic::AtomicBool;
 use common::{Project, SMALL};
 use proptest::prelude::*;
 use volgrasp::cache::Cache;
-use volgrasp::pipeline::PipelineFile;
+use volgrasp::pipeline::{PipelineFile, Plan};
 use volgrasp::progress::Reporter;
 use volgrasp::{Registry, run};
 
@@ -219,15 +219,7 @@ fn filled_cache() -> (Project, Vec<std::path::PathBuf>) {
         .plan(&registry, None)
         .unwrap();
     let cache = Cache::open(&p.path("cache")).unwrap();
-    run::run(
-        &plan,
-        &cache,
-        2,
-        &Reporter::new(),
-        &AtomicBool::new(false),
-        None,
-    )
-    .unwrap();
+    run_locally(&plan, &cache).unwrap();
     let files = walkdir::WalkDir::new(p.path("cache"))
         .into_iter()
         .flatten()
@@ -262,14 +254,7 @@ fn damaged_cache_files_are_found_by_verify_and_never_used() {
             let cache = Cache::open_existing(&p.path("cache")).unwrap();
             let _ = cache.verify(false);
             // A rerun never trusts the damaged file: it recomputes or fails cleanly.
-            let _ = run::run(
-                &plan,
-                &cache,
-                2,
-                &Reporter::new(),
-                &AtomicBool::new(false),
-                None,
-            );
+            let _ = run_locally(&plan, &cache);
             let _ = cache.gc(true, 1);
             let _ = cache.verify(true);
             std::fs::write(&files[i], &originals[i]).unwrap();
@@ -283,15 +268,19 @@ fn damaged_cache_files_are_found_by_verify_and_never_used() {
     // After all that damage, repaired and rerun, the cache is whole again.
     let cache = Cache::open_existing(&p.path("cache")).unwrap();
     let _ = cache.verify(true);
+    run_locally(&plan, &cache).unwrap();
+    let report = cache.verify(false).unwrap();
+    assert!(report.bad.is_empty(), "{:?}", report.bad);
+}
+
+/// Runs `plan` in this process, on two threads, never cancelled.
+fn run_locally(plan: &Plan, cache: &Cache) -> Result<run::Report, run::RunError> {
     run::run(
-        &plan,
-        &cache,
+        plan,
+        cache,
         2,
         &Reporter::new(),
         &AtomicBool::new(false),
         None,
     )
-    .unwrap();
-    let report = cache.verify(false).unwrap();
-    assert!(report.bad.is_empty(), "{:?}", report.bad);
 }
