@@ -10,12 +10,15 @@ cargo build --release -q
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 
-# volgrasp: objects → split_1 → … → split_19 (20 stages, each reading the previous table).
-{
-  printf '[pipeline]\nname = "chain20"\n\n[stage.s0]\nkind = "objects"\nper_category = 1\nsegments = 6\n'
-  for i in $(seq 1 19); do printf '\n[stage.s%d]\nkind = "split"\nin = { objects = "s%d" }\n' "$i" $((i - 1)); done
-} > "$work/chain20.toml"
-"$root/target/release/volgrasp" run "$work/chain20.toml" --cache "$work/vg-cache" > /dev/null 2>&1
+# volgrasp: objects → split_1 → … → split_N-1 (N stages, each reading the previous table).
+chain() { # N: writes $work/chainN.toml and runs it once into $work/vg-cache
+  {
+    printf '[pipeline]\nname = "chain%d"\n\n[stage.s0]\nkind = "objects"\nper_category = 1\nsegments = 6\n' "$1"
+    for i in $(seq 1 $(($1 - 1))); do printf '\n[stage.s%d]\nkind = "split"\nin = { objects = "s%d" }\n' "$i" $((i - 1)); done
+  } > "$work/chain$1.toml"
+  "$root/target/release/volgrasp" run "$work/chain$1.toml" --cache "$work/vg-cache" > /dev/null 2>&1
+}
+chain 20
 
 # DVC: the same shape, each stage a trivial command reading the previous stage's output.
 mkdir "$work/dvc" && cd "$work/dvc" && git init -q && "$root/bench/.venv/bin/dvc" init -q
@@ -56,6 +59,11 @@ printf '  volgrasp           '; measure "$root/target/release/volgrasp" run "$wo
 printf '  volgrasp --version '; measure "$root/target/release/volgrasp" --version
 printf '  make               '; measure make -s -C "$work/make"
 printf '  dvc repro          '; measure "$root/bench/.venv/bin/dvc" repro -q
+echo "no-op rerun of long chains, volgrasp alone (median of 11):"
+for n in 1000 4000; do
+  chain "$n"
+  printf '  %4d stages        ' "$n"; measure "$root/target/release/volgrasp" run "$work/chain$n.toml" --cache "$work/vg-cache"
+done
 # The paper pipeline's no-op, only on a cache that already holds its run (a cold one would
 # run it: hours): PAPER_CACHE=DIR bash bench/noop_rerun.sh
 if [ -n "${PAPER_CACHE:-}" ]; then

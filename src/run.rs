@@ -358,6 +358,13 @@ fn reasons(
     }
 }
 
+/// The cores this process may use (affinity and cgroup quota), read once: reading them
+/// takes a dozen system calls, a fair part of a no-op rerun.
+pub fn machine_cores() -> usize {
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
 /// The cores the running stages of a run share: a stage takes those free when it starts
 /// (at least one) and gives them back when it ends, so that stages side by side do not
 /// start a pool of every core each (cores² threads).
@@ -376,7 +383,7 @@ struct Cores<'b> {
 
 impl CpuBudget {
     fn of_this_machine() -> Self {
-        CpuBudget::new(std::thread::available_parallelism().map_or(1, |n| n.get()))
+        CpuBudget::new(machine_cores())
     }
 
     fn new(cores: usize) -> Self {
@@ -744,14 +751,31 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 /// Runs `plan` on `cache` with up to `jobs` stages at once. Stages whose key is in the
 /// cache are not run; a corrupt or missing input is set aside and its producer rerun.
 /// With `slurm`, stages whose resources ask for a job run as Slurm jobs.
+/// How a run is told to stop: `flag` is raised from outside (by Ctrl-C). `arm` is called
+/// before the first stage computes, so that a rerun that computes nothing installs no
+/// signal handler, whose thread costs a tenth of a no-op rerun's time.
+#[derive(Clone, Copy)]
+pub struct Cancel<'a> {
+    pub flag: &'a AtomicBool,
+    pub arm: fn(),
+}
+
+impl<'a> Cancel<'a> {
+    /// A flag that something else raises; nothing to install.
+    pub fn flag(flag: &'a AtomicBool) -> Self {
+        Cancel { flag, arm: || {} }
+    }
+}
+
 pub fn run(
     plan: &Plan,
     cache: &Cache,
     jobs: usize,
     reporter: &Reporter,
-    cancel: &AtomicBool,
+    cancel: Cancel,
     slurm: Option<&Slurm>,
 ) -> Result<Report, RunError> {
+    let Cancel { flag: cancel, arm } = cancel;
     let _shared = cache.lock_shared()?;
     let previous = cache.read_run(&plan.pipeline, &record_file(plan), plan.variant_label());
     let n = plan.stages.len();
@@ -803,6 +827,7 @@ pub fn run(
                         let _ = tx.send((i, outcome));
                         continue;
                     }
+                    arm();
                     let (tx, previous) = (tx.clone(), previous.as_ref());
                     scope.spawn(move || {
                         // A panicking stage fails alone: its lock is released as the

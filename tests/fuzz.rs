@@ -280,7 +280,7 @@ fn run_locally(plan: &Plan, cache: &Cache) -> Result<run::Report, run::RunError>
         cache,
         2,
         &Reporter::new(),
-        &AtomicBool::new(false),
+        run::Cancel::flag(&AtomicBool::new(false)),
         None,
     )
 }

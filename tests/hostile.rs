@@ -335,7 +335,15 @@ fn a_panicking_stage_fails_alone_and_releases_its_lock() {
     let cancel = AtomicBool::new(false);
     for _ in 0..2 {
         // Twice: a lock left held would make the second run wait forever.
-        let err = run::run(&plan, &cache, 2, &Reporter::new(), &cancel, None).unwrap_err();
+        let err = run::run(
+            &plan,
+            &cache,
+            2,
+            &Reporter::new(),
+            run::Cancel::flag(&cancel),
+            None,
+        )
+        .unwrap_err();
         let message = err.to_string();
         assert!(
             message.contains("stage `boom` failed") && message.contains("panicked"),
@@ -396,7 +404,14 @@ fn gc_keeps_the_checkpoints_a_rerun_can_resume_and_removes_abandoned_ones() {
             .unwrap()
             .plan(&registry, None)
             .unwrap();
-        run::run(&plan, &cache, 1, &Reporter::new(), &cancel, None)
+        run::run(
+            &plan,
+            &cache,
+            1,
+            &Reporter::new(),
+            run::Cancel::flag(&cancel),
+            None,
+        )
     };
     let checkpoints = || {
         std::fs::read_dir(p.path("cache/checkpoints"))

@@ -82,8 +82,18 @@ fn open_existing_cache(dir: &Path) -> Result<Cache, String> {
 
 const NO_REMOTE: &str = "error: no remote cache: give one with --remote URL or VOLGRASP_REMOTE (s3://BUCKET/PREFIX or a folder)";
 
-fn cancel_flag() -> &'static AtomicBool {
-    static CANCEL: AtomicBool = AtomicBool::new(false);
+/// Raised by Ctrl-C (or SIGTERM): running stages stop at their next step.
+static CANCEL: AtomicBool = AtomicBool::new(false);
+
+/// The run's stop signal; the handler is installed when the run first computes a stage.
+fn ctrl_c() -> run::Cancel<'static> {
+    run::Cancel {
+        flag: &CANCEL,
+        arm: install_ctrl_c,
+    }
+}
+
+fn install_ctrl_c() {
     static INSTALLED: std::sync::Once = std::sync::Once::new();
     INSTALLED.call_once(|| {
         let _ = ctrlc::set_handler(|| {
@@ -95,12 +105,10 @@ fn cancel_flag() -> &'static AtomicBool {
             errln!("\ninterrupting: finishing the running stages' current step (Ctrl-C again to stop at once)");
         });
     });
-    &CANCEL
 }
 
 fn jobs_or_default(jobs: Option<usize>) -> usize {
-    jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .max(1)
+    jobs.unwrap_or_else(run::machine_cores).max(1)
 }
 
 fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
@@ -244,7 +252,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                     &cache,
                     jobs_or_default(jobs),
                     &reporter,
-                    cancel_flag(),
+                    ctrl_c(),
                     slurm.as_ref(),
                 ) {
                     Ok(r) => reports.push(r),
@@ -751,7 +759,7 @@ fn run_one(
 ) -> Result<(ExitCode, Option<Report>), String> {
     let reporter = Reporter::new();
     let started = std::time::Instant::now();
-    match run::run(plan, cache, jobs, &reporter, cancel_flag(), slurm) {
+    match run::run(plan, cache, jobs, &reporter, ctrl_c(), slurm) {
         Ok(report) => {
             if json {
                 outln!(

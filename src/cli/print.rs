@@ -8,7 +8,7 @@ use arrow_array::{Array, RecordBatch};
 
 use super::flags::DagFormat;
 use crate::cache::Cache;
-use crate::output::outln;
+use crate::output::{out, outln};
 use crate::pipeline::Plan;
 use crate::run::{Report, State};
 
@@ -58,7 +58,14 @@ pub(super) fn with_output_paths(report: &Report, cache: &Cache) -> serde_json::V
     json
 }
 
+/// Prints the run table in one write: a no-op rerun's cost is mostly system calls.
 pub(super) fn print_report(report: &Report, wall: Option<f64>) {
+    out!("{}", render_report(report, wall));
+}
+
+fn render_report(report: &Report, wall: Option<f64>) -> String {
+    use std::fmt::Write;
+    let mut text = String::new();
     let width = report
         .stages
         .iter()
@@ -73,18 +80,16 @@ pub(super) fn print_report(report: &Report, wall: Option<f64>) {
         .max()
         .unwrap_or(4)
         .max(4);
-    outln!("{} / {}", report.pipeline, report.variant);
-    outln!(
+    let _ = writeln!(text, "{} / {}", report.pipeline, report.variant);
+    let _ = writeln!(
+        text,
         "  {:width$}  {:kind_width$}  {:8}  {:>8}  {:8}  reasons",
-        "stage",
-        "kind",
-        "state",
-        "seconds",
-        "key"
+        "stage", "kind", "state", "seconds", "key"
     );
     for s in &report.stages {
         let key = s.key.as_deref().map_or("-", |k| &k[..8]);
-        outln!(
+        let _ = writeln!(
+            text,
             "  {:width$}  {:kind_width$}  {:8}  {:>8.2}  {:8}  {}",
             s.name,
             s.kind,
@@ -105,7 +110,10 @@ pub(super) fn print_report(report: &Report, wall: Option<f64>) {
             0 => String::new(),
             n => format!(", {n} from the remote cache"),
         };
-        outln!("{executed} executed, {cached} cached{remote}, {wall:.2} s");
+        let _ = writeln!(
+            text,
+            "{executed} executed, {cached} cached{remote}, {wall:.2} s"
+        );
     }
     let summaries: Vec<_> = report
         .stages
@@ -113,13 +121,14 @@ pub(super) fn print_report(report: &Report, wall: Option<f64>) {
         .filter(|s| !s.summary.is_empty())
         .collect();
     if !summaries.is_empty() {
-        outln!("\nsummary:");
+        let _ = writeln!(text, "\nsummary:");
         for s in summaries {
             for line in &s.summary {
-                outln!("  {:width$}  {line}", s.name);
+                let _ = writeln!(text, "  {:width$}  {line}", s.name);
             }
         }
     }
+    text
 }
 
 pub(super) fn dag(plan: &Plan, format: DagFormat) -> String {
