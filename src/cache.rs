@@ -19,15 +19,16 @@
 //!   .volgrasp-cache               the marker: `gc` and `verify` touch no folder without it
 //! ```
 //! Every write goes to `tmp/`, is fsynced, then renamed: a crash leaves either the old
-//! state or the new one. Every read of an artifact checks its hash.
+//! state or the new one. Every read of an artifact checks its hash. The files themselves
+//! are kept by a [`Store`] (src/store.rs): the local [`Folder`], and a remote behind it.
 //!
 //! Names read back from disk (manifest keys, output hashes, run-record keys) are checked to
 //! be content hashes before they name a file, and walks over the cache never follow a
 //! symbolic link: a crafted cache cannot make volgrasp read, write or delete outside it.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs::{self, File, OpenOptions};
-use std::io::{self, Write};
+use std::fs::{self, File};
+use std::io;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -38,11 +39,14 @@ use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
 use serde::{Deserialize, Serialize};
 
 use crate::file_index::FileIndex;
-use crate::remote::Remote;
+use crate::store::{Folder, Store, io_err};
 
 const MARKER: &str = ".volgrasp-cache";
 /// The stat-keyed hashes of the files stages read from outside the cache.
 const FILE_INDEX: &str = "file-index.json";
+/// Shared by runs, exclusive for `gc`.
+const RUN_LOCK: &str = "lock";
+const CHECKPOINTS: &str = "checkpoints";
 const README_TITLE: &str = "# volgrasp cache";
 const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, the checkpoints of interrupted long stages under `checkpoints/`, and the latest run of each pipeline variant under `runs/`; `file-index.json` remembers the hashes of input files by their size and times.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
 
@@ -77,13 +81,6 @@ fn full_disk_hint(e: &io::Error) -> &'static str {
          move the cache to a larger disk with --cache, then run again to resume"
     } else {
         ""
-    }
-}
-
-fn io_err(path: &Path) -> impl FnOnce(io::Error) -> CacheError + '_ {
-    move |source| CacheError::Io {
-        path: path.display().to_string(),
-        source,
     }
 }
 
@@ -237,10 +234,10 @@ pub struct VerifyReport {
 
 #[derive(Clone)]
 pub struct Cache {
-    root: Arc<PathBuf>,
+    local: Arc<Folder>,
     files: Arc<FileIndex>,
     /// The shared tier behind this one (`--remote`), if any: see src/remote.rs.
-    remote: Option<Arc<Remote>>,
+    remote: Option<Arc<dyn Store>>,
 }
 
 impl From<crate::remote::RemoteError> for CacheError {
@@ -289,7 +286,7 @@ impl Cache {
             return Err(not_a_cache(root));
         }
         Ok(Cache {
-            root: Arc::new(root.to_path_buf()),
+            local: Arc::new(Folder::new(root)),
             files: Arc::new(FileIndex::new(root.join(FILE_INDEX))),
             remote: None,
         })
@@ -323,17 +320,17 @@ impl Cache {
     }
 
     pub fn root(&self) -> &Path {
-        &self.root
+        self.local.root()
     }
 
     /// This cache with `remote` behind it: what is not here is looked up there (and
     /// verified) before it is computed, and what is computed is uploaded.
-    pub fn with_remote(mut self, remote: Remote) -> Cache {
+    pub fn with_remote(mut self, remote: impl Store + 'static) -> Cache {
         self.remote = Some(Arc::new(remote));
         self
     }
 
-    pub fn remote(&self) -> Option<&Remote> {
+    pub fn remote(&self) -> Option<&dyn Store> {
         self.remote.as_deref()
     }
 
@@ -344,148 +341,82 @@ impl Cache {
 
     /// Keeps what [`Cache::hash_file`] learned for the next command.
     pub fn save_file_index(&self) {
-        self.files.save(|path, bytes| {
-            self.write_atomic(path, bytes)
+        self.files.save(|_, bytes| {
+            self.local
+                .put(FILE_INDEX, bytes)
                 .map_err(|e| std::io::Error::other(e.to_string()))
         });
     }
 
-    fn lock_file(&self, path: &Path) -> Result<File, CacheError> {
-        OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(path)
-            .map_err(io_err(path))
-    }
-
     /// Held by every run for its duration; `gc` cannot start while one is held.
     pub fn lock_shared(&self) -> Result<File, CacheError> {
-        let path = self.root.join("lock");
-        let file = self.lock_file(&path)?;
-        file.lock_shared().map_err(io_err(&path))?;
-        Ok(file)
+        self.local.lock_shared(RUN_LOCK)
     }
 
     /// For `gc`: fails at once if a run is using the cache.
     pub fn lock_exclusive(&self) -> Result<File, CacheError> {
-        let path = self.root.join("lock");
-        let file = self.lock_file(&path)?;
-        file.try_lock().map_err(|_| {
+        self.local.try_lock(RUN_LOCK)?.ok_or_else(|| {
             CacheError::Busy(format!(
                 "the cache {} is in use by a running volgrasp; try again when it has finished",
-                self.root.display()
+                self.local.location()
             ))
-        })?;
-        Ok(file)
+        })
     }
 
     /// Blocks while another process computes stage `key`, calling `on_wait` first if it
     /// has to wait.
     pub fn lock_stage(&self, key: &str, on_wait: impl FnOnce()) -> Result<File, CacheError> {
-        let path = self.root.join("locks").join(format!("{key}.lock"));
-        let file = self.lock_file(&path)?;
-        if file.try_lock().is_ok() {
+        let name = format!("locks/{key}.lock");
+        if let Some(file) = self.local.try_lock(&name)? {
             return Ok(file);
         }
         on_wait();
-        file.lock().map_err(io_err(&path))?;
-        Ok(file)
+        self.local.lock(&name)
     }
 
     /// Where the artifact `hash` lives; `hash` must have passed [`is_hash`].
     pub fn artifact_path(&self, hash: &str) -> PathBuf {
-        self.root.join(artifact_name(hash))
+        self.local.path(&artifact_name(hash))
     }
 
     /// Where `volgrasp report` writes the report of a pipeline variant by default. Reports
     /// are derived files: `gc` leaves them alone, and deleting one loses nothing.
     pub fn report_dir(&self, pipeline: &str, variant: &str) -> PathBuf {
-        self.root
-            .join("reports")
-            .join(file_safe(pipeline))
-            .join(file_safe(variant))
+        (self.local).path(&format!(
+            "reports/{}/{}",
+            file_safe(pipeline),
+            file_safe(variant)
+        ))
     }
 
     /// What the stage that computed `key` said while it ran (`show --log`).
     pub fn read_log(&self, key: &str) -> Option<String> {
-        is_hash(key).then(|| fs::read_to_string(self.log_path(key)).ok())?
+        let bytes = self
+            .local
+            .get(&log_name(is_hash(key).then_some(key)?))
+            .ok()??;
+        String::from_utf8(bytes).ok()
     }
 
     pub fn write_log(&self, key: &str, text: &str) -> Result<(), CacheError> {
-        self.write_atomic(&self.log_path(key), text.as_bytes())
-    }
-
-    fn log_path(&self, key: &str) -> PathBuf {
-        debug_assert!(is_hash(key), "log name {key:?} is not a hash");
-        self.root
-            .join("logs")
-            .join(&key[..2])
-            .join(format!("{key}.log"))
+        self.local.put(&log_name(key), text.as_bytes())
     }
 
     /// Where a Slurm job computing `key` writes its output (`--executor slurm`); `gc`
     /// keeps it while it keeps the result, as the stage's log.
     pub fn job_log_path(&self, key: &str) -> PathBuf {
         debug_assert!(is_hash(key), "log name {key:?} is not a hash");
-        self.root
-            .join("logs")
-            .join("slurm")
-            .join(format!("{key}.out"))
+        self.local.path(&format!("logs/slurm/{key}.out"))
     }
 
     /// The folder where the stage computing `key` keeps checkpoints across interrupted runs.
     pub fn checkpoint_dir(&self, key: &str) -> PathBuf {
-        self.root.join("checkpoints").join(key)
+        self.local.path(&format!("{CHECKPOINTS}/{key}"))
     }
 
-    fn manifest_path(&self, key: &str) -> PathBuf {
-        self.root.join(manifest_name(key))
-    }
-
-    /// Runs are recorded per pipeline file, not per pipeline name: an edited copy of a file
-    /// that keeps its name has records of its own and cannot orphan the original's results.
-    /// The run records of the pipeline `pipeline` in `file`: keyed by both, so that an
-    /// edited copy with the same name has records of its own.
-    fn runs_dir(&self, pipeline: &str, file: &str) -> PathBuf {
-        let file_hash = blake3::hash(file.as_bytes()).to_hex();
-        self.root
-            .join("runs")
-            .join(format!("{pipeline}-{}", &file_hash[..12]))
-    }
-
-    fn run_path(&self, pipeline: &str, file: &str, variant: &str) -> PathBuf {
-        self.runs_dir(pipeline, file)
-            .join(format!("{variant}.json"))
-    }
-
-    /// Writes `bytes` to `path` so that `path` is never seen half-written. The temporary
-    /// file is created exclusively (two processes cannot share one) and removed if the
-    /// write fails.
-    fn write_atomic(&self, path: &Path, bytes: &[u8]) -> Result<(), CacheError> {
-        let dir = path.parent().expect("cache paths have a parent");
-        if !dir.is_dir() {
-            fs::create_dir_all(dir).map_err(io_err(dir))?;
-            // Make the new shard folder itself durable.
-            if let Some(parent) = dir.parent() {
-                sync_dir(parent);
-            }
-        }
-        let tmp = self.root.join("tmp");
-        let mut temp = tempfile::Builder::new()
-            .suffix(".tmp")
-            .tempfile_in(&tmp)
-            .map_err(io_err(&tmp))?;
-        temp.write_all(bytes)
-            .and_then(|_| temp.as_file().sync_all())
-            .map_err(io_err(temp.path()))?;
-        temp.persist(path).map_err(|e| CacheError::Io {
-            path: path.display().to_string(),
-            source: e.error,
-        })?;
-        // Make the rename itself durable.
-        sync_dir(dir);
-        Ok(())
+    /// Once the stage computing `key` is committed, its checkpoints are no longer needed.
+    pub fn remove_checkpoints(&self, key: &str) {
+        let _ = self.local.remove_tree(&format!("{CHECKPOINTS}/{key}"));
     }
 
     /// Stores a table; identical content is stored once.
@@ -495,10 +426,9 @@ impl Cache {
             why: e.to_string(),
         })?;
         let hash = blake3::hash(&bytes).to_hex().to_string();
-        let path = self.artifact_path(&hash);
-        let present = fs::metadata(&path).is_ok_and(|m| m.len() == bytes.len() as u64);
-        if !present {
-            self.write_atomic(&path, &bytes)?;
+        let name = artifact_name(&hash);
+        if !matches!(self.local.size(&name), Ok(Some(n)) if n == bytes.len() as u64) {
+            self.local.put(&name, &bytes)?;
         }
         Ok(ArtifactRef {
             hash,
@@ -515,22 +445,11 @@ impl Cache {
                 why: "its name is not a content hash".into(),
             });
         }
-        let path = self.artifact_path(hash);
-        let shown = path.display().to_string();
-        let bytes = match fs::read(&path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == io::ErrorKind::NotFound && self.remote.is_some() => {
-                self.download_artifact(hash)?
-            }
-            Err(e) if e.kind() == io::ErrorKind::NotFound => {
-                return Err(CacheError::Missing { path: shown });
-            }
-            Err(e) => {
-                return Err(CacheError::Io {
-                    path: shown,
-                    source: e,
-                });
-            }
+        let shown = self.artifact_path(hash).display().to_string();
+        let bytes = match self.local.get(&artifact_name(hash))? {
+            Some(b) => b,
+            None if self.remote.is_some() => self.download_artifact(hash)?,
+            None => return Err(CacheError::Missing { path: shown }),
         };
         let actual = blake3::hash(&bytes).to_hex().to_string();
         if actual != hash {
@@ -554,7 +473,7 @@ impl Cache {
     fn download_artifact(&self, hash: &str) -> Result<Vec<u8>, CacheError> {
         let remote = self.remote.as_ref().expect("called with a remote");
         let name = artifact_name(hash);
-        let shown = format!("{}/{name}", remote.url());
+        let shown = format!("{}/{name}", remote.location());
         let bytes = remote.get(&name)?.ok_or(CacheError::Missing {
             path: shown.clone(),
         })?;
@@ -574,8 +493,8 @@ impl Cache {
         }
         // A command that only reads may run on a folder that is not a cache yet: it then
         // uses the bytes without keeping them.
-        if is_cache(&self.root) {
-            self.write_atomic(&self.artifact_path(hash), &bytes)?;
+        if is_cache(self.local.root()) {
+            self.local.put(&name, &bytes)?;
         }
         Ok(bytes)
     }
@@ -584,7 +503,7 @@ impl Cache {
     /// and on the remote.
     pub fn discard(&self, hash: &str) {
         if is_hash(hash) {
-            let _ = fs::remove_file(self.artifact_path(hash));
+            let _ = self.local.delete(&artifact_name(hash));
             if let Some(remote) = &self.remote {
                 let _ = remote.delete(&artifact_name(hash));
             }
@@ -596,7 +515,7 @@ impl Cache {
     pub fn fetch_remote(&self, key: &str) -> Result<OnRemote, CacheError> {
         let mut found = self.find_remote(key)?;
         if let (OnRemote::Whole(manifest), Some(remote)) = (&mut found, &self.remote) {
-            manifest.provenance.fetched_from = Some(remote.url().to_string());
+            manifest.provenance.fetched_from = Some(remote.location().to_string());
             self.write_manifest(manifest)?;
         }
         Ok(found)
@@ -627,7 +546,7 @@ impl Cache {
                 "the remote's {name} is not a manifest volgrasp wrote"
             )));
         };
-        if let Some((output, size)) = self.unreadable_output(&manifest, remote)? {
+        if let Some((output, size)) = self.unreadable_output(&manifest, remote.as_ref())? {
             let found = size.map_or("missing".to_string(), |n| format!("{n} bytes"));
             return Ok(OnRemote::Damaged(format!(
                 "the remote's copy of output `{output}` is truncated or corrupt ({found}, not {} bytes)",
@@ -642,7 +561,7 @@ impl Cache {
     fn unreadable_output(
         &self,
         manifest: &Manifest,
-        remote: &Remote,
+        remote: &dyn Store,
     ) -> Result<Option<(String, Option<u64>)>, CacheError> {
         for (output, a) in &manifest.outputs {
             if self.artifact_here(a) {
@@ -668,17 +587,18 @@ impl Cache {
             if remote.size(&name)? == Some(a.bytes) {
                 continue;
             }
-            let path = self.artifact_path(&a.hash);
-            let bytes = fs::read(&path).map_err(io_err(&path))?;
+            let bytes = self.local.get(&name)?.ok_or_else(|| CacheError::Missing {
+                path: self.artifact_path(&a.hash).display().to_string(),
+            })?;
             // A copy of another size is corrupt or truncated: replace it.
             remote.delete(&name)?;
-            written += usize::from(remote.put_if_absent(&name, bytes)?);
+            written += usize::from(remote.put_if_absent(&name, &bytes)?);
         }
         // Where this copy came from is said only here.
         let mut shared = manifest.clone();
         shared.provenance.fetched_from = None;
         let bytes = serde_json::to_vec_pretty(&shared).expect("manifests serialize");
-        written += usize::from(remote.put_if_absent(&manifest_name(&manifest.key), bytes)?);
+        written += usize::from(remote.put_if_absent(&manifest_name(&manifest.key), &bytes)?);
         Ok(written)
     }
 
@@ -687,14 +607,9 @@ impl Cache {
         let Some(remote) = &self.remote else {
             return Ok(());
         };
-        let path = self.run_path(&record.pipeline, &record.file, &record.variant);
-        let name = path
-            .strip_prefix(self.root.as_path())
-            .expect("run records are in the cache")
-            .to_string_lossy()
-            .replace('\\', "/");
+        let name = run_name(&record.pipeline, &record.file, &record.variant);
         let bytes = serde_json::to_vec_pretty(record).expect("run records serialize");
-        Ok(remote.put(&name, bytes)?)
+        remote.put(&name, &bytes)
     }
 
     /// Mark and sweep on the remote: every manifest a run record there names, and the
@@ -776,7 +691,7 @@ impl Cache {
         if !is_hash(key) {
             return None;
         }
-        let bytes = fs::read(self.manifest_path(key)).ok()?;
+        let bytes = self.local.get(&manifest_name(key)).ok()??;
         serde_json::from_slice::<Manifest>(&bytes)
             .ok()
             .filter(|m| m.key == key && m.names_only_hashes())
@@ -787,23 +702,23 @@ impl Cache {
     pub fn outputs_present(&self, manifest: &Manifest) -> bool {
         match &self.remote {
             None => manifest.outputs.values().all(|a| self.artifact_here(a)),
-            Some(remote) => matches!(self.unreadable_output(manifest, remote), Ok(None)),
+            Some(remote) => matches!(self.unreadable_output(manifest, remote.as_ref()), Ok(None)),
         }
     }
 
     /// Whether artifact `a` is on disk at its recorded size.
     fn artifact_here(&self, a: &ArtifactRef) -> bool {
-        fs::metadata(self.artifact_path(&a.hash)).is_ok_and(|m| m.len() == a.bytes)
+        matches!(self.local.size(&artifact_name(&a.hash)), Ok(Some(n)) if n == a.bytes)
     }
 
     pub fn write_manifest(&self, manifest: &Manifest) -> Result<(), CacheError> {
         let bytes = serde_json::to_vec_pretty(manifest).expect("manifests serialize");
-        self.write_atomic(&self.manifest_path(&manifest.key), &bytes)
+        self.local.put(&manifest_name(&manifest.key), &bytes)
     }
 
     pub fn remove_manifest(&self, key: &str) {
         if is_hash(key) {
-            let _ = fs::remove_file(self.manifest_path(key));
+            let _ = self.local.delete(&manifest_name(key));
         }
     }
 
@@ -818,42 +733,40 @@ impl Cache {
             return Ok(false);
         }
         let bytes = serde_json::to_vec_pretty(record).expect("run records serialize");
-        let path = self.run_path(&record.pipeline, &record.file, &record.variant);
+        let (dir, variant) = (
+            runs_dir_name(&record.pipeline, &record.file),
+            record.variant.as_str(),
+        );
+        let name = format!("{dir}/{variant}.json");
         // The record it replaces goes to the variant's history, which `gc --keep-last`
         // keeps results of.
         // A damaged record is not worth keeping: it would only fail `verify`.
-        if let Some(old) = fs::read(&path).ok().filter(|b| parse_run(b).is_ok()) {
+        if let Some(old) = (self.local.get(&name).ok().flatten()).filter(|b| parse_run(b).is_ok()) {
             let nanos = std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_nanos());
-            let history = self
-                .history_dir(&path)
-                .join(format!("{nanos:024}-{}.json", std::process::id()));
-            self.write_atomic(&history, &old)?;
+            let history = format!(
+                "{dir}/{HISTORY}/{variant}/{nanos:024}-{}.json",
+                std::process::id()
+            );
+            self.local.put(&history, &old)?;
         }
-        self.write_atomic(&path, &bytes)?;
+        self.local.put(&name, &bytes)?;
         Ok(true)
-    }
-
-    /// Where the earlier records of the run record at `path` are kept.
-    fn history_dir(&self, record: &Path) -> PathBuf {
-        let variant = record
-            .file_stem()
-            .map_or("".into(), |s| s.to_string_lossy().into_owned());
-        record.with_file_name(HISTORY).join(variant)
     }
 
     /// The last run of `variant` of the pipeline `pipeline` in `file` (its canonical path).
     pub fn read_run(&self, pipeline: &str, file: &str, variant: &str) -> Option<RunRecord> {
-        parse_run(&fs::read(self.run_path(pipeline, file, variant)).ok()?).ok()
+        parse_run(&self.local.get(&run_name(pipeline, file, variant)).ok()??).ok()
     }
 
     /// The latest recorded runs of the pipeline `pipeline` in `file`, one per variant.
     pub fn runs_of(&self, pipeline: &str, file: &str) -> Vec<RunRecord> {
-        files_under(&self.runs_dir(pipeline, file))
+        (self.local.list(&runs_dir_name(pipeline, file)))
+            .unwrap_or_default()
             .iter()
-            .filter(|path| !is_history(path))
-            .filter_map(|path| parse_run(&fs::read(path).ok()?).ok())
+            .filter(|l| !is_history(Path::new(&l.name)))
+            .filter_map(|l| parse_run(&self.local.get(&l.name).ok()??).ok())
             .collect()
     }
 
@@ -862,7 +775,7 @@ impl Cache {
     /// parse is an error, since `gc` would otherwise delete everything it protects.
     fn runs(&self) -> Result<Vec<(RunRecord, usize, PathBuf)>, CacheError> {
         let mut records = Vec::new();
-        let mut paths = self.files_under("runs");
+        let mut paths = self.files_under("runs")?;
         // Latest first, then each history newest first: its rank is its age.
         paths.sort_by_key(|p| {
             (
@@ -881,7 +794,7 @@ impl Cache {
             } else {
                 0
             };
-            let bytes = fs::read(&path).map_err(io_err(&path))?;
+            let bytes = self.read_file(&path)?;
             let record = parse_run(&bytes).map_err(|why| CacheError::Corrupt {
                 path: path.display().to_string(),
                 why: format!(
@@ -895,8 +808,22 @@ impl Cache {
 
     /// The files under `dir`, never following a symbolic link (a link is listed as a file:
     /// removing it removes the link, not what it points to).
-    fn files_under(&self, dir: &str) -> Vec<PathBuf> {
-        files_under(&self.root.join(dir))
+    fn files_under(&self, dir: &str) -> Result<Vec<PathBuf>, CacheError> {
+        Ok((self.local.list(dir)?)
+            .into_iter()
+            .map(|l| self.local.path(&l.name))
+            .collect())
+    }
+
+    /// A file that a listing of this cache found.
+    fn read_file(&self, path: &Path) -> Result<Vec<u8>, CacheError> {
+        (self.local.get(&self.local.name_of(path))?).ok_or_else(|| CacheError::Missing {
+            path: path.display().to_string(),
+        })
+    }
+
+    fn remove_file(&self, path: &Path) -> Result<(), CacheError> {
+        self.local.delete(&self.local.name_of(path))
     }
 
     /// Removes every manifest and artifact that none of the last `keep_last` runs of any
@@ -931,7 +858,7 @@ impl Cache {
             }
         }
         let mut report = GcReport::default();
-        for path in self.files_under("stages") {
+        for path in self.files_under("stages")? {
             let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
             if !keys.contains(key) {
                 if let Some(m) = is_hash(key).then(|| self.manifest(key)).flatten() {
@@ -954,34 +881,28 @@ impl Cache {
         // A checkpoint folder outlives its stage only when the stage stopped early; once no
         // run record names it as interrupted (the stage finished, or its params moved on),
         // nothing will ever resume from it.
-        let checkpoint_root = self.root.join("checkpoints");
-        for entry in fs::read_dir(&checkpoint_root)
-            .into_iter()
-            .flatten()
-            .flatten()
-        {
-            if !resumable.contains(entry.file_name().to_string_lossy().as_ref()) {
-                let path = entry.path();
-                let files = files_under(&path);
-                report.bytes += files
-                    .iter()
-                    .map(|f| fs::symlink_metadata(f).map_or(0, |m| m.len()))
+        for entry in self.local.entries(CHECKPOINTS) {
+            if !resumable.contains(entry.as_str()) {
+                let name = format!("{CHECKPOINTS}/{entry}");
+                report.bytes += (self.local.list(&name)?.iter())
+                    .map(|l| l.bytes)
                     .sum::<u64>();
-                report.checkpoints.push(path);
+                report.checkpoints.push(self.local.path(&name));
             }
         }
-        for path in self.files_under("artifacts") {
+        for listed in self.local.list("artifacts")? {
+            let path = self.local.path(&listed.name);
             let hash = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
             if !live_artifacts.contains(hash) {
-                report.bytes += fs::metadata(&path).map_or(0, |m| m.len());
+                report.bytes += listed.bytes;
                 report.artifacts.push(path);
             }
         }
-        report.other.extend(self.files_under("tmp"));
-        report.other.extend(self.files_under("locks"));
+        report.other.extend(self.files_under("tmp")?);
+        report.other.extend(self.files_under("locks")?);
         report
             .other
-            .extend(self.files_under("logs").into_iter().filter(|path| {
+            .extend(self.files_under("logs")?.into_iter().filter(|path| {
                 let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
                 !keys.contains(key)
             }));
@@ -996,10 +917,10 @@ impl Cache {
                 .chain(&report.artifacts)
                 .chain(&report.other)
             {
-                fs::remove_file(path).map_err(io_err(path))?;
+                self.remove_file(path)?;
             }
             for path in &report.checkpoints {
-                remove_entry(path)?;
+                self.local.remove_tree(&self.local.name_of(path))?;
             }
         }
         Ok(report)
@@ -1016,7 +937,7 @@ impl Cache {
         };
         let mut report = VerifyReport::default();
         let mut bad_artifacts = BTreeSet::new();
-        for path in self.files_under("artifacts") {
+        for path in self.files_under("artifacts")? {
             report.checked += 1;
             let name = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
             let named_right = path.extension().is_some_and(|e| e == "arrow") && is_hash(name);
@@ -1031,7 +952,7 @@ impl Cache {
                 report.repaired.push(path);
             }
         }
-        for path in self.files_under("stages") {
+        for path in self.files_under("stages")? {
             report.checked += 1;
             let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
             let broken = match self.manifest(key) {
@@ -1065,16 +986,17 @@ impl Cache {
                 report.repaired.push(path);
             }
         }
-        let runs = self.files_under("runs");
+        let runs = self.files_under("runs")?;
         for path in &runs {
             report.checked += 1;
-            match fs::read(path)
+            match self
+                .read_file(path)
                 .map_err(|e| e.to_string())
                 .and_then(|b| parse_run(&b))
             {
                 // An earlier run's record is only history: a damaged one goes with repair.
                 Err(_) if repair && is_history(path) => {
-                    fs::remove_file(path).map_err(io_err(path))?;
+                    self.remove_file(path)?;
                     report.repaired.push(path.clone());
                 }
                 Err(why) => report
@@ -1082,7 +1004,7 @@ impl Cache {
                     .push(format!("{}: run record {why}", path.display())),
                 Ok(record) => {
                     for (stage, key) in &record.stages {
-                        if !self.manifest_path(key).exists() {
+                        if !self.local.path(&manifest_name(key)).exists() {
                             report.bad.push(format!(
                                 "{}: stage `{stage}` ({}) has no manifest: its result was deleted",
                                 path.display(),
@@ -1095,7 +1017,7 @@ impl Cache {
         }
         if repair {
             for path in &report.repaired {
-                fs::remove_file(path).map_err(io_err(path))?;
+                self.remove_file(path)?;
             }
         } else {
             report.repaired.clear();
@@ -1153,6 +1075,24 @@ fn manifest_name(key: &str) -> String {
     format!("stages/{}/{key}.json", &key[..2])
 }
 
+/// The log of the stage that computed `key`; `key` must have passed [`is_hash`].
+fn log_name(key: &str) -> String {
+    debug_assert!(is_hash(key), "log name {key:?} is not a hash");
+    format!("logs/{}/{key}.log", &key[..2])
+}
+
+/// The folder of the run records of the pipeline `pipeline` in `file` (its canonical
+/// path): keyed by both, so that an edited copy of a file that keeps its name has records
+/// of its own and cannot orphan the original's results.
+fn runs_dir_name(pipeline: &str, file: &str) -> String {
+    let file_hash = blake3::hash(file.as_bytes()).to_hex();
+    format!("runs/{pipeline}-{}", &file_hash[..12])
+}
+
+fn run_name(pipeline: &str, file: &str, variant: &str) -> String {
+    format!("{}/{variant}.json", runs_dir_name(pipeline, file))
+}
+
 fn parse_run(bytes: &[u8]) -> Result<RunRecord, String> {
     let record: RunRecord =
         serde_json::from_slice(bytes).map_err(|e| format!("does not parse: {e}"))?;
@@ -1169,36 +1109,6 @@ fn parse_run(bytes: &[u8]) -> Result<RunRecord, String> {
     }
 }
 
-fn files_under(root: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        if fs::symlink_metadata(&d).is_ok_and(|m| m.file_type().is_symlink()) {
-            continue;
-        }
-        for entry in fs::read_dir(&d).into_iter().flatten().flatten() {
-            let path = entry.path();
-            match entry.file_type() {
-                Ok(t) if t.is_dir() => stack.push(path),
-                _ => out.push(path),
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
-/// Removes a file, a link (never what it points at) or a folder with all it holds.
-fn remove_entry(path: &Path) -> Result<(), CacheError> {
-    let is_dir = fs::symlink_metadata(path).is_ok_and(|m| m.is_dir());
-    let removed = if is_dir {
-        fs::remove_dir_all(path)
-    } else {
-        fs::remove_file(path)
-    };
-    removed.map_err(io_err(path))
-}
-
 fn is_cache(root: &Path) -> bool {
     root.join(MARKER).is_file()
         // Caches written before the marker existed start their README with its title.
@@ -1211,12 +1121,6 @@ fn not_a_cache(root: &Path) -> CacheError {
          pass --cache with a new or empty folder, or the folder of an existing cache",
         root.display()
     ))
-}
-
-fn sync_dir(dir: &Path) {
-    if let Ok(d) = File::open(dir) {
-        let _ = d.sync_all();
-    }
 }
 
 fn encode(table: &RecordBatch) -> Result<Vec<u8>, arrow_schema::ArrowError> {

@@ -6,6 +6,7 @@ pub mod cache;
 pub mod cli;
 pub mod compare;
 pub mod diagnostic;
+pub mod executor;
 pub mod export;
 mod file_index;
 mod output;
@@ -16,6 +17,7 @@ pub mod remote;
 pub mod report;
 pub mod run;
 pub mod slurm;
+pub mod store;
 mod tables;
 
 pub use registry::Registry;

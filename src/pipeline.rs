@@ -25,6 +25,7 @@ use toml::de::{DeTable, DeValue};
 use volgrasp_api::{DynStage, Resources};
 
 use crate::diagnostic::Diagnostic;
+use crate::executor::ExecutorKind;
 use crate::registry::Registry;
 
 type Span = Range<usize>;
@@ -187,6 +188,9 @@ pub struct PipelineFile {
     pub seed: u64,
     pub stages: Vec<StageDecl>,
     pub variants: Vec<VariantDecl>,
+    /// `[executor] kind = …`: where stages compute unless `--executor` or
+    /// `VOLGRASP_EXECUTOR` says otherwise. It never changes a key.
+    pub executor: Option<ExecutorKind>,
 }
 
 /// A stage ready to run: its typed params (canonical JSON) and where its inputs come from.
@@ -475,7 +479,11 @@ impl PipelineFile {
                     )
                     .help(format!(
                         "write a [{section}] section{}",
-                        if section == "pipeline" { "" } else { ".NAME" }
+                        if ["pipeline", "executor"].contains(&section) {
+                            ""
+                        } else {
+                            ".NAME"
+                        }
                     )),
                 );
             }
@@ -509,6 +517,26 @@ impl PipelineFile {
                     (k, _) => errors.push(
                         diag(kspan, format!("unknown key `{k}` in [pipeline]"))
                             .suggest(k, ["name", "seed", "description"]),
+                    ),
+                }
+            }
+        }
+
+        let mut executor = None;
+        if let (Some(table), Some(toml::Value::Table(values))) =
+            (subtable(doc, "executor"), values.get("executor"))
+        {
+            for (key, value) in values {
+                let (kspan, vspan) = spans_of(table, key).unwrap_or_default();
+                match (key.as_str(), value.as_str()) {
+                    ("kind", Some("local")) => executor = Some(ExecutorKind::Local),
+                    ("kind", Some("slurm")) => executor = Some(ExecutorKind::Slurm),
+                    ("kind", _) => errors.push(
+                        diag(vspan, format!("executor kind {value} is neither \"local\" nor \"slurm\""))
+                            .help("write kind = \"local\" (stages compute in this process) or kind = \"slurm\" (heavy stages are submitted with sbatch)"),
+                    ),
+                    (k, _) => errors.push(
+                        diag(kspan, format!("unknown key `{k}` in [executor]")).suggest(k, ["kind"]),
                     ),
                 }
             }
@@ -640,6 +668,7 @@ impl PipelineFile {
                 seed,
                 stages,
                 variants,
+                executor,
             })
         } else {
             Err(Errors(errors))
@@ -808,8 +837,13 @@ impl PipelineFile {
                     );
                 }
             }
+            // Resources are no param (they never change a key), but a variant may set them
+            // with its params: "train.resources" = { cpus = 8 }, or "train.resources.cpus" = 8.
+            let mut resource_overrides = Vec::new();
             for o in overrides.iter().filter(|o| o.stage == decl.name) {
-                if o.param == "kind" || o.param == "in" {
+                if o.param == "resources" || o.param.starts_with("resources.") {
+                    resource_overrides.push(*o);
+                } else if o.param == "kind" || o.param == "in" {
                     errors.push(
                         at(
                             o,
@@ -980,19 +1014,43 @@ impl PipelineFile {
                 }
                 inputs.push((input.slot.clone(), from, output));
             }
-            let resources = match &decl.resources {
+            const RESOURCES_HELP: &str = "write resources = { job = true, cpus = 4, memory_gb = 16.0, gpus = 0, time_minutes = 120 } (any of these keys)";
+            let mut resources = match &decl.resources {
                 None => kind.resources(),
                 Some((value, span)) => match resources_over(kind.resources(), value) {
                     Ok(r) => r,
                     Err(why) => {
                         errors.push(
-                            self.diag(span.clone(), format!("`resources` of stage `{}`: {why}", decl.name))
-                                .help("write resources = { job = true, cpus = 4, memory_gb = 16.0, gpus = 0, time_minutes = 120 } (any of these keys)"),
+                            self.diag(
+                                span.clone(),
+                                format!("`resources` of stage `{}`: {why}", decl.name),
+                            )
+                            .help(RESOURCES_HELP),
                         );
                         continue;
                     }
                 },
             };
+            for o in resource_overrides {
+                let value = match o.param.strip_prefix("resources.") {
+                    Some(field) => toml::Value::Table(toml::Table::from_iter([(
+                        field.to_string(),
+                        o.value.clone(),
+                    )])),
+                    None => o.value.clone(),
+                };
+                match resources_over(resources, &value) {
+                    Ok(r) => resources = r,
+                    Err(why) => errors.push(
+                        at(
+                            o,
+                            o.value_span.clone(),
+                            format!("`resources` of stage `{}`: {why}", decl.name),
+                        )
+                        .help(RESOURCES_HELP),
+                    ),
+                }
+            }
             planned.push((
                 decl,
                 PlannedStage {
@@ -1107,7 +1165,7 @@ pub fn variant_of_label(label: &str) -> &str {
 }
 
 /// The top-level tables of a pipeline file.
-const SECTIONS: [&str; 4] = ["pipeline", "stage", "variant", "grid"];
+const SECTIONS: [&str; 5] = ["pipeline", "stage", "variant", "grid", "executor"];
 
 /// The most variants one `[grid]` may expand into.
 const MAX_GRID_VARIANTS: usize = 1000;

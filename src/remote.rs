@@ -17,6 +17,7 @@ use std::sync::{Arc, OnceLock};
 use std::time::{Duration, SystemTime};
 
 use futures_util::TryStreamExt;
+
 use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as StorePath;
@@ -24,6 +25,9 @@ use object_store::{
     BackoffConfig, ClientConfigKey, ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload,
     RetryConfig,
 };
+
+use crate::cache::CacheError;
+use crate::store::{Listed, Store};
 
 /// A remote cache, opened from a URL: `s3://bucket/prefix`, or a folder (`file:///path` or a
 /// plain path). Its client is built on first use, so a run that finds everything in the
@@ -51,15 +55,6 @@ struct Client {
 pub struct RemoteError {
     pub url: String,
     pub message: String,
-}
-
-/// One object of a listing.
-#[derive(Debug, Clone)]
-pub struct Listed {
-    /// Its name under the remote's prefix (e.g. `stages/ab/<key>.json`).
-    pub name: String,
-    pub bytes: u64,
-    pub modified: SystemTime,
 }
 
 impl Remote {
@@ -157,10 +152,6 @@ impl Remote {
         })
     }
 
-    pub fn url(&self) -> &str {
-        &self.url
-    }
-
     /// The client, and where object `name` is in its store.
     fn at(&self, name: &str) -> Result<(&Client, StorePath), RemoteError> {
         let client = self.client()?;
@@ -178,133 +169,133 @@ impl Remote {
             message: format!("{what} {name}: {e}"),
         }
     }
+}
 
-    /// The object `name`, or `None` if there is none.
-    pub fn get(&self, name: &str) -> Result<Option<Vec<u8>>, RemoteError> {
+/// Uploads are create-if-absent where the cache asks for it (artifacts, manifests) and
+/// replace only run records.
+impl Store for Remote {
+    fn location(&self) -> &str {
+        &self.url
+    }
+
+    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, CacheError> {
         let (client, path) = self.at(name)?;
-        client.runtime.block_on(async {
-            match client.store.get(&path).await {
-                Ok(got) => match got.bytes().await {
-                    Ok(bytes) => Ok(Some(bytes.to_vec())),
+        client
+            .runtime
+            .block_on(async {
+                match client.store.get(&path).await {
+                    Ok(got) => match got.bytes().await {
+                        Ok(bytes) => Ok(Some(bytes.to_vec())),
+                        Err(e) => Err(self.error("reading", name, e)),
+                    },
+                    Err(object_store::Error::NotFound { .. }) => Ok(None),
                     Err(e) => Err(self.error("reading", name, e)),
-                },
-                Err(object_store::Error::NotFound { .. }) => Ok(None),
-                Err(e) => Err(self.error("reading", name, e)),
-            }
-        })
+                }
+            })
+            .map_err(CacheError::from)
     }
 
-    /// The size of object `name`, or `None` if there is none.
-    pub fn size(&self, name: &str) -> Result<Option<u64>, RemoteError> {
+    fn size(&self, name: &str) -> Result<Option<u64>, CacheError> {
         let (client, path) = self.at(name)?;
-        client.runtime.block_on(async {
-            match client.store.head(&path).await {
-                Ok(meta) => Ok(Some(meta.size)),
-                Err(object_store::Error::NotFound { .. }) => Ok(None),
-                Err(e) => Err(self.error("looking up", name, e)),
-            }
-        })
+        client
+            .runtime
+            .block_on(async {
+                match client.store.head(&path).await {
+                    Ok(meta) => Ok(Some(meta.size)),
+                    Err(object_store::Error::NotFound { .. }) => Ok(None),
+                    Err(e) => Err(self.error("looking up", name, e)),
+                }
+            })
+            .map_err(CacheError::from)
     }
 
-    /// Uploads `bytes` as `name` unless an object of that name exists; whether it wrote.
-    pub fn put_if_absent(&self, name: &str, bytes: Vec<u8>) -> Result<bool, RemoteError> {
+    fn put_if_absent(&self, name: &str, bytes: &[u8]) -> Result<bool, CacheError> {
         let (client, path) = self.at(name)?;
         let options = PutOptions {
             mode: PutMode::Create,
             ..PutOptions::default()
         };
-        client.runtime.block_on(async {
-            match client
-                .store
-                .put_opts(&path, PutPayload::from(bytes), options)
-                .await
-            {
-                Ok(_) => Ok(true),
-                Err(object_store::Error::AlreadyExists { .. })
-                | Err(object_store::Error::Precondition { .. }) => Ok(false),
-                Err(e) => Err(self.error("uploading", name, e)),
-            }
-        })
+        client
+            .runtime
+            .block_on(async {
+                match client
+                    .store
+                    .put_opts(&path, PutPayload::from(bytes.to_vec()), options)
+                    .await
+                {
+                    Ok(_) => Ok(true),
+                    Err(object_store::Error::AlreadyExists { .. })
+                    | Err(object_store::Error::Precondition { .. }) => Ok(false),
+                    Err(e) => Err(self.error("uploading", name, e)),
+                }
+            })
+            .map_err(CacheError::from)
     }
 
-    /// Uploads `bytes` as `name`, replacing what is there (run records only).
-    pub fn put(&self, name: &str, bytes: Vec<u8>) -> Result<(), RemoteError> {
+    fn put(&self, name: &str, bytes: &[u8]) -> Result<(), CacheError> {
         let (client, path) = self.at(name)?;
-        client.runtime.block_on(async {
-            client
-                .store
-                .put(&path, PutPayload::from(bytes))
-                .await
-                .map(|_| ())
-                .map_err(|e| self.error("uploading", name, e))
-        })
+        client
+            .runtime
+            .block_on(async {
+                client
+                    .store
+                    .put(&path, PutPayload::from(bytes.to_vec()))
+                    .await
+                    .map(|_| ())
+                    .map_err(|e| self.error("uploading", name, e))
+            })
+            .map_err(CacheError::from)
     }
 
-    pub fn delete(&self, name: &str) -> Result<(), RemoteError> {
+    fn delete(&self, name: &str) -> Result<(), CacheError> {
         let (client, path) = self.at(name)?;
-        client.runtime.block_on(async {
-            match client.store.delete(&path).await {
-                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
-                Err(e) => Err(self.error("deleting", name, e)),
-            }
-        })
+        client
+            .runtime
+            .block_on(async {
+                match client.store.delete(&path).await {
+                    Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                    Err(e) => Err(self.error("deleting", name, e)),
+                }
+            })
+            .map_err(CacheError::from)
     }
 
-    /// Every object under folder `dir` (e.g. `stages`), at any depth.
-    pub fn list(&self, dir: &str) -> Result<Vec<Listed>, RemoteError> {
+    fn list(&self, dir: &str) -> Result<Vec<Listed>, CacheError> {
         let (client, path) = self.at(dir)?;
         let skip = if client.prefix.is_empty() {
             0
         } else {
             client.prefix.len() + 1
         };
-        client.runtime.block_on(async {
-            let metas: Vec<_> = client
-                .store
-                .list(Some(&path))
-                .try_collect()
-                .await
-                .map_err(|e| self.error("listing", dir, e))?;
-            Ok(metas
-                .into_iter()
-                .map(|m| Listed {
-                    name: m.location.as_ref()[skip.min(m.location.as_ref().len())..].to_string(),
-                    bytes: m.size,
-                    modified: SystemTime::UNIX_EPOCH
-                        + Duration::from_secs(m.last_modified.timestamp().max(0) as u64),
-                })
-                .collect())
-        })
+        client
+            .runtime
+            .block_on(async {
+                let metas: Vec<_> = client
+                    .store
+                    .list(Some(&path))
+                    .try_collect()
+                    .await
+                    .map_err(|e| self.error("listing", dir, e))?;
+                let mut listed: Vec<Listed> = metas
+                    .into_iter()
+                    .map(|m| Listed {
+                        name: m.location.as_ref()[skip.min(m.location.as_ref().len())..]
+                            .to_string(),
+                        bytes: m.size,
+                        modified: SystemTime::UNIX_EPOCH
+                            + Duration::from_secs(m.last_modified.timestamp().max(0) as u64),
+                    })
+                    .collect();
+                listed.sort_by(|a, b| a.name.cmp(&b.name));
+                Ok::<_, RemoteError>(listed)
+            })
+            .map_err(CacheError::from)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_folder_remote_creates_once_lists_and_deletes() {
-        let dir = tempfile::tempdir().unwrap();
-        let remote = Remote::open(dir.path().join("r").to_str().unwrap()).unwrap();
-        assert_eq!(remote.get("stages/ab/x.json").unwrap(), None);
-        assert!(
-            remote
-                .put_if_absent("stages/ab/x.json", b"one".to_vec())
-                .unwrap()
-        );
-        assert!(
-            !remote
-                .put_if_absent("stages/ab/x.json", b"two".to_vec())
-                .unwrap()
-        );
-        assert_eq!(remote.get("stages/ab/x.json").unwrap().unwrap(), b"one");
-        assert_eq!(remote.size("stages/ab/x.json").unwrap(), Some(3));
-        let listed = remote.list("stages").unwrap();
-        assert_eq!(listed.len(), 1);
-        assert_eq!(listed[0].name, "stages/ab/x.json");
-        remote.delete("stages/ab/x.json").unwrap();
-        assert_eq!(remote.size("stages/ab/x.json").unwrap(), None);
-    }
 
     #[test]
     fn urls_that_are_not_remotes_are_refused() {

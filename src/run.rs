@@ -6,15 +6,14 @@ use std::panic::AssertUnwindSafe;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
-use std::time::Instant;
 
 use serde::Serialize;
-use volgrasp_api::{Context, Inputs, StageError};
+use volgrasp_api::{Inputs, StageError};
 
 use crate::cache::{Cache, CacheError, InputRef, Manifest, OnRemote, RunRecord};
+use crate::executor::{Computed, Executor, Work};
 use crate::pipeline::{Plan, PlannedStage};
 use crate::progress::Reporter;
-use crate::slurm::Slurm;
 
 /// Everything a stage's cache key is made of.
 #[derive(Debug, Clone, Serialize)]
@@ -358,64 +357,6 @@ fn reasons(
     }
 }
 
-/// The cores this process may use (affinity and cgroup quota), read once: reading them
-/// takes a dozen system calls, a fair part of a no-op rerun.
-pub fn machine_cores() -> usize {
-    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-}
-
-/// The cores the running stages of a run share: a stage takes those free when it starts
-/// (at least one) and gives them back when it ends, so that stages side by side do not
-/// start a pool of every core each (cores² threads).
-struct CpuBudget {
-    free: std::sync::Mutex<usize>,
-}
-
-/// Cores taken from a [`CpuBudget`], given back on drop.
-struct Cores<'b> {
-    budget: &'b CpuBudget,
-    /// Threads the stage may run.
-    threads: usize,
-    /// How many of them were free in the budget (the rest is the one every stage gets).
-    taken: usize,
-}
-
-impl CpuBudget {
-    fn of_this_machine() -> Self {
-        CpuBudget::new(machine_cores())
-    }
-
-    fn new(cores: usize) -> Self {
-        CpuBudget {
-            free: std::sync::Mutex::new(cores),
-        }
-    }
-
-    fn take(&self) -> Cores<'_> {
-        let mut free = self.free.lock().unwrap_or_else(|e| e.into_inner());
-        let taken = *free;
-        *free = 0;
-        Cores {
-            budget: self,
-            threads: taken.max(1),
-            taken,
-        }
-    }
-}
-
-impl Cores<'_> {
-    fn count(&self) -> usize {
-        self.threads
-    }
-}
-
-impl Drop for Cores<'_> {
-    fn drop(&mut self) {
-        *self.budget.free.lock().unwrap_or_else(|e| e.into_inner()) += self.taken;
-    }
-}
-
 #[allow(clippy::too_many_arguments)]
 fn execute(
     plan: &Plan,
@@ -425,8 +366,7 @@ fn execute(
     previous: Option<&RunRecord>,
     reporter: &Reporter,
     cancel: &AtomicBool,
-    budget: &CpuBudget,
-    slurm: Option<&Slurm>,
+    executor: &dyn Executor,
 ) -> Outcome {
     let stage = &plan.stages[index];
     let (parts, refs) = match key_parts(plan, stage, upstream, cache) {
@@ -453,7 +393,7 @@ fn execute(
             &key[..8]
         ))
     };
-    let _lock = match cache.lock_stage(&key, on_wait) {
+    let lock = match cache.lock_stage(&key, on_wait) {
         Ok(lock) => lock,
         Err(e) => return Outcome::Failed(e.to_string()),
     };
@@ -501,186 +441,26 @@ fn execute(
         }
     }
 
-    if let Some(slurm) = slurm.filter(|_| stage.resources.job) {
-        // The worker takes the stage's lock and commits the result itself.
-        drop(_lock);
-        drop(inputs);
-        return run_as_job(slurm, plan, stage, &key, cache, reporter, cancel, why);
-    }
-    reporter.line(&format!(
-        "[{}] running ({}): {}",
-        stage.name,
-        &key[..8],
-        why.join("; ")
-    ));
-    let started = Instant::now();
-    let sink = reporter.stage(&stage.name);
-    let checkpoints = cache.checkpoint_dir(&key);
-    let ctx = Context::new(plan.seed, &plan.base_dir, &sink, cancel).with_checkpoints(&checkpoints);
-    // Each running stage gets a thread pool of its own, so a long parallel stage cannot
-    // queue a short one's work behind its own (they share the global pool otherwise), as
-    // large as the cores the other running stages leave free.
-    let cores = budget.take();
-    let result = match rayon::ThreadPoolBuilder::new()
-        .num_threads(cores.count())
-        .build()
-    {
-        Ok(pool) => pool.install(|| stage.stage.run(&stage.params, &inputs, &ctx)),
-        Err(_) => stage.stage.run(&stage.params, &inputs, &ctx),
+    let work = Work {
+        plan,
+        stage,
+        key: &key,
+        parts: &parts,
+        refs,
+        inputs,
+        lock,
+        why: &why,
+        cache,
+        reporter,
+        cancel,
     };
-    drop(cores);
-    let outputs = match result {
-        Ok(o) => o,
-        Err(error) => return Outcome::Interrupted { key, error },
-    };
-    let (warnings, log) = (sink.warnings(), sink.log());
-    drop(sink);
-    let seconds = started.elapsed().as_secs_f64();
-    let declared: Vec<&str> = stage.stage.outputs().iter().map(|s| s.name).collect();
-    for name in outputs.tables.keys() {
-        if !declared.contains(&name.as_str()) {
-            return Outcome::Failed(format!(
-                "produced output `{name}`, which kind `{}` does not declare",
-                stage.kind
-            ));
+    match executor.compute(work) {
+        Computed::Done(m) => {
+            let r = StageReport::of(stage, &key, State::Executed, &m, why);
+            Outcome::Done(m, r)
         }
-    }
-    let mut artifacts = BTreeMap::new();
-    for name in declared {
-        let Some(table) = outputs.tables.get(name) else {
-            return Outcome::Failed(format!("did not produce its declared output `{name}`"));
-        };
-        match cache.write_artifact(table) {
-            Ok(a) => artifacts.insert(name.to_string(), a),
-            Err(e) => return Outcome::Failed(e.to_string()),
-        };
-    }
-    let manifest = Manifest {
-        key: key.clone(),
-        kind: stage.kind.clone(),
-        version: parts.version,
-        stage: stage.name.clone(),
-        params: parts.params.clone(),
-        seed: parts.seed,
-        inputs: refs,
-        external: parts.external.clone(),
-        backend: parts.backend.clone(),
-        outputs: artifacts,
-        summary: outputs.summary.clone(),
-        warnings,
-        seconds,
-        provenance: crate::cache::Provenance::now(&plan.base_dir),
-    };
-    // The log first: a manifest never names a result whose log is still to come. It is
-    // informational, so failing to write it fails nothing.
-    let _ = cache.write_log(&key, &stage_log(stage, &manifest, &log));
-    if let Err(e) = cache.write_manifest(&manifest) {
-        return Outcome::Failed(e.to_string());
-    }
-    if let Err(e) = cache.publish(&manifest) {
-        return Outcome::Failed(format!("computed, but not uploaded: {e}"));
-    }
-    // The outputs are stored: the checkpoints that led to them are no longer needed.
-    let _ = std::fs::remove_dir_all(&checkpoints);
-    reporter.line(&format!("[{}] done in {seconds:.2} s", stage.name));
-    let r = StageReport::of(stage, &key, State::Executed, &manifest, why);
-    Outcome::Done(Box::new(manifest), r)
-}
-
-/// The log kept beside a result: what ran, what it said, what it made.
-fn stage_log(stage: &PlannedStage, manifest: &Manifest, lines: &[String]) -> String {
-    let mut out = format!(
-        "stage `{}` (kind `{}`, version {}), key {}\nparams {}\n",
-        stage.name,
-        stage.kind,
-        manifest.version,
-        manifest.key,
-        crate::pipeline::shown(&manifest.params)
-    );
-    for line in lines {
-        out += line;
-        out += "\n";
-    }
-    out += &format!("{:9.2} s  done\n", manifest.seconds);
-    for line in &manifest.summary {
-        out += &format!("summary: {line}\n");
-    }
-    out
-}
-
-/// Runs `stage` as a Slurm job and waits for it; Ctrl-C cancels the job.
-#[allow(clippy::too_many_arguments)]
-fn run_as_job(
-    slurm: &Slurm,
-    plan: &Plan,
-    stage: &PlannedStage,
-    key: &str,
-    cache: &Cache,
-    reporter: &Reporter,
-    cancel: &AtomicBool,
-    why: Vec<String>,
-) -> Outcome {
-    let job = match slurm.submit(plan, stage, key, &cache.job_log_path(key)) {
-        Ok(job) => job,
-        Err(e) => return Outcome::Failed(e),
-    };
-    let r = &stage.resources;
-    reporter.line(&format!(
-        "[{}] submitted ({}) as Slurm job {} ({} CPUs, {} GB, {} min{}): {}",
-        stage.name,
-        &key[..8],
-        job.id,
-        r.cpus,
-        r.memory_gb,
-        r.time_minutes,
-        if r.gpus > 0 {
-            format!(", {} GPUs", r.gpus)
-        } else {
-            String::new()
-        },
-        why.join("; ")
-    ));
-    let started = Instant::now();
-    let mut last = String::new();
-    loop {
-        if cancel.load(Ordering::SeqCst) {
-            slurm.cancel(&job);
-            reporter.line(&format!("[{}] cancelled Slurm job {}", stage.name, job.id));
-            return Outcome::Interrupted {
-                key: key.to_string(),
-                error: StageError::Cancelled,
-            };
-        }
-        match slurm.state(&job) {
-            Ok(Some(state)) => {
-                if state != last {
-                    reporter.line(&format!("[{}] Slurm job {} is {state}", stage.name, job.id));
-                    last = state;
-                }
-                std::thread::sleep(std::time::Duration::from_millis(300));
-            }
-            Ok(None) => break,
-            Err(e) => return Outcome::Failed(e),
-        }
-    }
-    match cache.manifest(key).filter(|m| cache.outputs_present(m)) {
-        Some(m) => {
-            reporter.line(&format!(
-                "[{}] done in {:.2} s as Slurm job {} ({:.2} s computing)",
-                stage.name,
-                started.elapsed().as_secs_f64(),
-                job.id,
-                m.seconds
-            ));
-            let report = StageReport::of(stage, key, State::Executed, &m, why);
-            Outcome::Done(Box::new(m), report)
-        }
-        None => Outcome::Failed(format!(
-            "Slurm job {} ended without a result; the end of its log {}:\n{}",
-            job.id,
-            job.log.display(),
-            slurm.log_tail(&job, 12)
-        )),
+        Computed::Stopped(error) => Outcome::Interrupted { key, error },
+        Computed::Failed(message) => Outcome::Failed(message),
     }
 }
 
@@ -748,9 +528,6 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     )
 }
 
-/// Runs `plan` on `cache` with up to `jobs` stages at once. Stages whose key is in the
-/// cache are not run; a corrupt or missing input is set aside and its producer rerun.
-/// With `slurm`, stages whose resources ask for a job run as Slurm jobs.
 /// How a run is told to stop: `flag` is raised from outside (by Ctrl-C). `arm` is called
 /// before the first stage computes, so that a rerun that computes nothing installs no
 /// signal handler, whose thread costs a tenth of a no-op rerun's time.
@@ -767,13 +544,16 @@ impl<'a> Cancel<'a> {
     }
 }
 
+/// Runs `plan` on `cache` with up to `jobs` stages at once. Stages whose key is in the
+/// cache are not run; a corrupt or missing input is set aside and its producer rerun.
+/// The others are computed by `executor` (in this process, or some as Slurm jobs).
 pub fn run(
     plan: &Plan,
     cache: &Cache,
     jobs: usize,
     reporter: &Reporter,
     cancel: Cancel,
-    slurm: Option<&Slurm>,
+    executor: &dyn Executor,
 ) -> Result<Report, RunError> {
     let Cancel { flag: cancel, arm } = cancel;
     let _shared = cache.lock_shared()?;
@@ -805,7 +585,6 @@ pub fn run(
     let mut ready: std::collections::BTreeSet<usize> =
         (0..n).filter(|&i| waiting[i] == 0).collect();
 
-    let budget = &CpuBudget::of_this_machine();
     std::thread::scope(|scope| {
         let (tx, rx) = mpsc::channel::<(usize, Outcome)>();
         let mut running = 0;
@@ -834,8 +613,7 @@ pub fn run(
                         // stack unwinds, and the scheduler hears of it like any failure.
                         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
                             execute(
-                                plan, i, &upstream, cache, previous, reporter, cancel, budget,
-                                slurm,
+                                plan, i, &upstream, cache, previous, reporter, cancel, executor,
                             )
                         }))
                         .unwrap_or_else(|panic| Outcome::Failed(panic_message(&*panic)));
@@ -1103,26 +881,6 @@ mod tests {
             external: None,
             backend: backend.map(str::to_string),
         }
-    }
-
-    #[test]
-    fn stages_side_by_side_share_the_cores_and_give_them_back() {
-        let budget = CpuBudget::new(4);
-        let first = budget.take();
-        assert_eq!(first.count(), 4);
-        // Nothing is free: the next stage still runs, on one thread.
-        let second = budget.take();
-        assert_eq!(second.count(), 1);
-        drop(first);
-        let third = budget.take();
-        assert_eq!(third.count(), 4);
-        drop(second);
-        drop(third);
-        assert_eq!(
-            budget.take().count(),
-            4,
-            "the one extra thread is not a core"
-        );
     }
 
     #[test]

@@ -10,7 +10,12 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
 
+use volgrasp_api::StageError;
+
+use crate::executor::{Computed, Executor, Local, Work};
 use crate::pipeline::{Plan, PlannedStage, variant_of_label};
 
 /// How to submit workers.
@@ -20,6 +25,8 @@ pub struct Slurm {
     /// The cache, as an absolute path the nodes see.
     cache: PathBuf,
     remote: Option<String>,
+    /// Computes the light stages, in this process.
+    local: Local,
 }
 
 /// A submitted job.
@@ -39,6 +46,7 @@ impl Slurm {
             program,
             cache,
             remote: remote.map(str::to_string),
+            local: Local::default(),
         })
     }
 
@@ -165,6 +173,90 @@ impl Slurm {
         let text = std::fs::read_to_string(&job.log).unwrap_or_default();
         let all: Vec<&str> = text.lines().collect();
         all[all.len().saturating_sub(lines)..].join("\n")
+    }
+}
+
+/// Stages whose resources ask for a job run as one, and the driver waits for it (Ctrl-C
+/// cancels it); the others compute in this process.
+impl Executor for Slurm {
+    fn compute(&self, work: Work<'_>) -> Computed {
+        if !work.stage.resources.job {
+            return self.local.compute(work);
+        }
+        let Work {
+            plan,
+            stage,
+            key,
+            why,
+            cache,
+            reporter,
+            cancel,
+            lock,
+            inputs,
+            ..
+        } = work;
+        // The worker takes the stage's lock and reads the inputs itself, and commits the
+        // result.
+        drop((lock, inputs));
+        let slurm = self;
+        let job = match slurm.submit(plan, stage, key, &cache.job_log_path(key)) {
+            Ok(job) => job,
+            Err(e) => return Computed::Failed(e),
+        };
+        let r = &stage.resources;
+        reporter.line(&format!(
+            "[{}] submitted ({}) as Slurm job {} ({} CPUs, {} GB, {} min{}): {}",
+            stage.name,
+            &key[..8],
+            job.id,
+            r.cpus,
+            r.memory_gb,
+            r.time_minutes,
+            if r.gpus > 0 {
+                format!(", {} GPUs", r.gpus)
+            } else {
+                String::new()
+            },
+            why.join("; ")
+        ));
+        let started = Instant::now();
+        let mut last = String::new();
+        loop {
+            if cancel.load(Ordering::SeqCst) {
+                slurm.cancel(&job);
+                reporter.line(&format!("[{}] cancelled Slurm job {}", stage.name, job.id));
+                return Computed::Stopped(StageError::Cancelled);
+            }
+            match slurm.state(&job) {
+                Ok(Some(state)) => {
+                    if state != last {
+                        reporter.line(&format!("[{}] Slurm job {} is {state}", stage.name, job.id));
+                        last = state;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(300));
+                }
+                Ok(None) => break,
+                Err(e) => return Computed::Failed(e),
+            }
+        }
+        match cache.manifest(key).filter(|m| cache.outputs_present(m)) {
+            Some(m) => {
+                reporter.line(&format!(
+                    "[{}] done in {:.2} s as Slurm job {} ({:.2} s computing)",
+                    stage.name,
+                    started.elapsed().as_secs_f64(),
+                    job.id,
+                    m.seconds
+                ));
+                Computed::Done(Box::new(m))
+            }
+            None => Computed::Failed(format!(
+                "Slurm job {} ended without a result; the end of its log {}:\n{}",
+                job.id,
+                job.log.display(),
+                slurm.log_tail(&job, 12)
+            )),
+        }
     }
 }
 

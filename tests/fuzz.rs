@@ -281,6 +281,6 @@ fn run_locally(plan: &Plan, cache: &Cache) -> Result<run::Report, run::RunError>
         2,
         &Reporter::new(),
         run::Cancel::flag(&AtomicBool::new(false)),
-        None,
+        &volgrasp::executor::Local::default(),
     )
 }

@@ -341,7 +341,7 @@ fn a_panicking_stage_fails_alone_and_releases_its_lock() {
             2,
             &Reporter::new(),
             run::Cancel::flag(&cancel),
-            None,
+            &volgrasp::executor::Local::default(),
         )
         .unwrap_err();
         let message = err.to_string();
@@ -410,7 +410,7 @@ fn gc_keeps_the_checkpoints_a_rerun_can_resume_and_removes_abandoned_ones() {
             1,
             &Reporter::new(),
             run::Cancel::flag(&cancel),
-            None,
+            &volgrasp::executor::Local::default(),
         )
     };
     let checkpoints = || {

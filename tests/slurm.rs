@@ -92,9 +92,10 @@ fn a_failing_job_says_why_and_a_cancelled_run_cancels_its_jobs() {
     p.write("broken/parts/a.obj", "not a mesh\n");
     p.write(
         "f.toml",
-        "[pipeline]\nname = \"failing\"\n\n[stage.objects]\nkind = \"objects\"\nsource = { dir = \"broken\" }\nstrict = true\nresources = { job = true }\n",
+        "[pipeline]\nname = \"failing\"\n\n[executor]\nkind = \"slurm\"\n\n[stage.objects]\nkind = \"objects\"\nsource = { dir = \"broken\" }\nstrict = true\nresources = { job = true }\n",
     );
-    let failed = p.run(&["--cache", "c", "--executor", "slurm", "run", "f.toml"]);
+    // The pipeline's [executor] table chooses Slurm.
+    let failed = p.run(&["--cache", "c", "run", "f.toml"]);
     assert_ne!(failed.code, 0);
     assert!(
         failed.stderr.contains("ended without a result"),
@@ -114,7 +115,7 @@ fn a_failing_job_says_why_and_a_cancelled_run_cancels_its_jobs() {
             )
             .replace("per_category = 1", "per_category = 8"),
     );
-    let mut run = p
+    let run = p
         .command(&["--cache", "c", "--executor", "slurm", "run", "long.toml"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -167,4 +168,67 @@ fn bad_resources_are_named_and_resources_change_no_key() {
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
     p.write("p.toml", &pipeline());
     p.run(&["status", "p.toml", "--json"]).assert_all("fresh");
+}
+
+#[test]
+fn variants_set_resources_and_the_executor_table_chooses_where_stages_compute() {
+    use std::path::Path;
+    use volgrasp::Registry;
+    use volgrasp::executor::ExecutorKind;
+    use volgrasp::pipeline::PipelineFile;
+
+    let text = pipeline().replace(
+        "[variant.three_views]",
+        "[executor]\nkind = \"slurm\"\n\n[variant.big]\n\"scans.views\" = 4\n\"scans.resources.cpus\" = 8\n\"voxels.resources\" = { memory_gb = 6.0, gpus = 1 }\n\n[variant.three_views]",
+    );
+    let registry = Registry::builtin();
+    let file = PipelineFile::parse(Path::new("p.toml"), text.clone()).unwrap();
+    file.check(&registry).unwrap();
+    assert_eq!(file.executor, Some(ExecutorKind::Slurm));
+    let resources = |variant: Option<&str>, stage: &str| {
+        let plan = file.plan(&registry, variant).unwrap();
+        plan.stages
+            .iter()
+            .find(|s| s.name == stage)
+            .unwrap()
+            .resources
+    };
+    let (base, big) = (resources(None, "scans"), resources(Some("big"), "scans"));
+    assert_eq!((base.cpus, big.cpus), (1, 8));
+    assert_eq!(
+        big.time_minutes, 10,
+        "the stage's own resources stay under the variant's"
+    );
+    let voxels = resources(Some("big"), "voxels");
+    assert_eq!((voxels.memory_gb, voxels.gpus, voxels.cpus), (6.0, 1, 1));
+
+    // A bad value names the variant's line; a bad executor kind names its own.
+    let bad = text.replace(
+        "\"scans.resources.cpus\" = 8",
+        "\"scans.resources.cpus\" = 0",
+    );
+    let e = PipelineFile::parse(Path::new("p.toml"), bad)
+        .unwrap()
+        .check(&registry);
+    let e = e.unwrap_err().to_string();
+    assert!(
+        e.contains("`resources` of stage `scans`") && e.contains("resources.cpus\" = 0"),
+        "{e}"
+    );
+    let bad = text.replace("kind = \"slurm\"", "kind = \"slurn\"");
+    let e = PipelineFile::parse(Path::new("p.toml"), bad)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("neither \"local\" nor \"slurm\"") && e.contains("p.toml:"),
+        "{e}"
+    );
+
+    // The command line wins over the table: this runs here, with no cluster.
+    let p = Project::new();
+    p.write("p.toml", &text);
+    let local = p.run(&["--executor", "local", "run", "p.toml"]);
+    assert_eq!(local.code, 0, "{}", local.stderr);
+    assert!(!local.stderr.contains("Slurm job"), "{}", local.stderr);
 }

@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
+use crate::executor::ExecutorKind;
+
 #[derive(Parser)]
 #[command(
     name = "volgrasp",
@@ -31,22 +33,11 @@ pub(super) struct Cli {
     /// Where stages compute: `local` (default), or `slurm`: stages whose resources ask for
     /// a job (trainings, long evaluations; `resources = { job = … }` per stage) are
     /// submitted with sbatch, on this cache, which every node must see.
-    #[arg(
-        long,
-        global = true,
-        env = "VOLGRASP_EXECUTOR",
-        value_enum,
-        default_value = "local"
-    )]
-    pub(super) executor: ExecutorKind,
+    /// The pipeline's `[executor]` table chooses when neither this nor the variable does.
+    #[arg(long, global = true, env = "VOLGRASP_EXECUTOR", value_enum)]
+    pub(super) executor: Option<ExecutorKind>,
     #[command(subcommand)]
     pub(super) command: Command,
-}
-
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub(super) enum ExecutorKind {
-    Local,
-    Slurm,
 }
 
 #[derive(Clone, Copy, ValueEnum)]

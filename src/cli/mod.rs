@@ -11,6 +11,7 @@ use clap::Parser;
 
 use crate::cache::{Cache, OnRemote};
 use crate::compare::{Column, compare_columns};
+use crate::executor::{Executor, ExecutorKind, Local, machine_cores};
 use crate::output::{errln, out, outln};
 use crate::pipeline::{PipelineFile, Plan, Settings};
 use crate::progress::Reporter;
@@ -22,7 +23,7 @@ use crate::slurm::Slurm;
 mod flags;
 mod print;
 
-use flags::{Cli, Command, ExecutorKind, RowFormat};
+use flags::{Cli, Command, RowFormat};
 use print::{
     dag, made_by, preview, print_report, print_status, to_csv, to_json_rows, with_output_paths,
 };
@@ -107,18 +108,28 @@ fn install_ctrl_c() {
     });
 }
 
+/// Slurm's executor where one was chosen, else `local`.
+fn executor<'a>(slurm: &'a Option<Slurm>, local: &'a Local) -> &'a dyn Executor {
+    match slurm {
+        Some(slurm) => slurm,
+        None => local,
+    }
+}
+
 fn jobs_or_default(jobs: Option<usize>) -> usize {
-    jobs.unwrap_or_else(run::machine_cores).max(1)
+    jobs.unwrap_or_else(machine_cores).max(1)
 }
 
 fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
     let settings = Settings::parse(&cli.set).map_err(|e| e.to_string())?;
-    let slurm = match cli.executor {
-        ExecutorKind::Local => None,
-        ExecutorKind::Slurm => {
-            Some(Slurm::new(&cli.cache, cli.remote.as_deref()).map_err(|e| format!("error: {e}"))?)
-        }
+    // The command line or VOLGRASP_EXECUTOR, else the pipeline's [executor] table.
+    let slurm_for = |file: &PipelineFile| match cli.executor.or(file.executor) {
+        Some(ExecutorKind::Slurm) => Slurm::new(&cli.cache, cli.remote.as_deref())
+            .map(Some)
+            .map_err(|e| format!("error: {e}")),
+        _ => Ok(None),
     };
+    let local = Local::default();
     match cli.command {
         Command::Run {
             pipeline,
@@ -144,8 +155,14 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                 return Ok(ExitCode::SUCCESS);
             }
             let cache = open_cache(&cli.cache, cli.remote.as_deref())?;
-            let (code, report) =
-                run_one(&plan, &cache, jobs_or_default(jobs), json, slurm.as_ref())?;
+            let slurm = slurm_for(&file)?;
+            let (code, report) = run_one(
+                &plan,
+                &cache,
+                jobs_or_default(jobs),
+                json,
+                executor(&slurm, &local),
+            )?;
             if let Some(report) = report.filter(|_| !json) {
                 refresh_report(&file, &full, &report, &cache, registry);
             }
@@ -236,6 +253,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             let file = PipelineFile::load(&pipeline).map_err(|e| e.to_string())?;
             file.check(registry).map_err(|e| e.to_string())?;
             let cache = open_cache(&cli.cache, cli.remote.as_deref())?;
+            let slurm = slurm_for(&file)?;
             let variants: Vec<Option<String>> = std::iter::once(None)
                 .chain(file.variants.iter().map(|v| Some(v.name.clone())))
                 .collect();
@@ -253,7 +271,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                     jobs_or_default(jobs),
                     &reporter,
                     ctrl_c(),
-                    slurm.as_ref(),
+                    executor(&slurm, &local),
                 ) {
                     Ok(r) => reports.push(r),
                     Err(e) => return Err(run_error(e)),
@@ -298,10 +316,10 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             variant,
             json,
         } => {
-            let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
+            let (file, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
             let mut report = run::status(&plan, &cache);
-            if let Some(slurm) = &slurm {
+            if let Some(slurm) = &slurm_for(&file)? {
                 let jobs = slurm.queued().map_err(|e| format!("error: {e}"))?;
                 for line in &mut report.stages {
                     let Some(key) = &line.key else { continue };
@@ -464,7 +482,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         Command::Push { pipeline, variant } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_read_only_cache(&cli.cache, cli.remote.as_deref())?;
-            let remote = cache.remote().ok_or(NO_REMOTE)?.url().to_string();
+            let remote = cache.remote().ok_or(NO_REMOTE)?.location().to_string();
             let (report, manifests) = run::inspect(&plan, &cache);
             let (mut stages, mut objects) = (0, 0);
             for (line, manifest) in report.stages.iter().zip(&manifests) {
@@ -501,7 +519,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
         Command::Pull { pipeline, variant } => {
             let (_, plan) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let cache = open_cache(&cli.cache, cli.remote.as_deref())?;
-            let remote = cache.remote().ok_or(NO_REMOTE)?.url().to_string();
+            let remote = cache.remote().ok_or(NO_REMOTE)?.location().to_string();
             let (report, _) = run::inspect(&plan, &cache);
             let (mut stages, mut bytes) = (0, 0);
             for line in report.stages.iter().filter(|l| l.state == State::Remote) {
@@ -550,7 +568,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
                     ));
                 }
                 let cache = with_remote(cache.clone(), cli.remote.as_deref())?;
-                let remote = cache.remote().ok_or(NO_REMOTE)?.url().to_string();
+                let remote = cache.remote().ok_or(NO_REMOTE)?.location().to_string();
                 let grace = std::time::Duration::from_secs_f64(hours * 3600.0);
                 let r = cache
                     .gc_remote(dry_run, grace)
@@ -755,11 +773,11 @@ fn run_one(
     cache: &Cache,
     jobs: usize,
     json: bool,
-    slurm: Option<&Slurm>,
+    executor: &dyn Executor,
 ) -> Result<(ExitCode, Option<Report>), String> {
     let reporter = Reporter::new();
     let started = std::time::Instant::now();
-    match run::run(plan, cache, jobs, &reporter, ctrl_c(), slurm) {
+    match run::run(plan, cache, jobs, &reporter, ctrl_c(), executor) {
         Ok(report) => {
             if json {
                 outln!(
