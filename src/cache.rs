@@ -14,6 +14,7 @@
 //!   file-index.json               content hashes of input files outside the cache, by
 //!                                 their stat (src/file_index.rs)
 //!   locks/<key>.lock              held while a stage computes, so two runs compute it once
+//!   pending/<key>                 a result computed with a remote and not uploaded yet
 //!   tmp/                          files being written; renamed into place when complete
 //!   lock                          shared by runs, exclusive for `gc`
 //!   .volgrasp-cache               the marker: `gc` and `verify` touch no folder without it
@@ -47,6 +48,8 @@ const FILE_INDEX: &str = "file-index.json";
 /// Shared by runs, exclusive for `gc`.
 const RUN_LOCK: &str = "lock";
 const CHECKPOINTS: &str = "checkpoints";
+/// Marks of results computed with a remote but not uploaded yet.
+const PENDING: &str = "pending";
 const README_TITLE: &str = "# volgrasp cache";
 const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, the checkpoints of interrupted long stages under `checkpoints/`, and the latest run of each pipeline variant under `runs/`; `file-index.json` remembers the hashes of input files by their size and times.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
 
@@ -306,6 +309,7 @@ impl Cache {
             "tmp",
             "checkpoints",
             "logs",
+            PENDING,
         ] {
             let path = root.join(dir);
             if fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()) {
@@ -576,11 +580,47 @@ impl Cache {
     }
 
     /// Uploads the outputs of `manifest`, then the manifest, each only if absent there.
-    /// Returns how many objects were written.
+    /// Returns how many objects were written. Until the manifest is up, a mark under
+    /// `pending/` says it must be: a run killed mid-upload, or one whose remote stopped
+    /// answering, leaves the mark, and the next run with a remote uploads the result first
+    /// ([`Cache::publish_pending`]), although it finds the result here.
     pub fn publish(&self, manifest: &Manifest) -> Result<usize, CacheError> {
         let Some(remote) = &self.remote else {
             return Ok(0);
         };
+        let mark = format!("{PENDING}/{}", manifest.key);
+        self.local.put(&mark, b"")?;
+        let written = self.upload(remote.as_ref(), manifest)?;
+        self.local.delete(&mark)?;
+        Ok(written)
+    }
+
+    /// Uploads what earlier runs computed but could not upload (see [`Cache::publish`]):
+    /// how many results.
+    pub fn publish_pending(&self) -> Result<usize, CacheError> {
+        if self.remote.is_none() {
+            return Ok(0);
+        }
+        let mut published = 0;
+        for key in self
+            .local
+            .entries(PENDING)
+            .into_iter()
+            .filter(|k| is_hash(k))
+        {
+            match self.manifest(&key) {
+                Some(manifest) => {
+                    self.publish(&manifest)?;
+                    published += 1;
+                }
+                // Removed since (gc, or recomputed and replaced): nothing to upload.
+                None => self.local.delete(&format!("{PENDING}/{key}"))?,
+            }
+        }
+        Ok(published)
+    }
+
+    fn upload(&self, remote: &dyn Store, manifest: &Manifest) -> Result<usize, CacheError> {
         let mut written = 0;
         for a in manifest.outputs.values() {
             let name = artifact_name(&a.hash);
@@ -900,12 +940,15 @@ impl Cache {
         }
         report.other.extend(self.files_under("tmp")?);
         report.other.extend(self.files_under("locks")?);
-        report
-            .other
-            .extend(self.files_under("logs")?.into_iter().filter(|path| {
-                let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-                !keys.contains(key)
-            }));
+        // A log, or a mark of a result still to upload, goes with its result.
+        for dir in ["logs", PENDING] {
+            report
+                .other
+                .extend(self.files_under(dir)?.into_iter().filter(|path| {
+                    let key = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+                    !keys.contains(key)
+                }));
+        }
         report.forgotten_runs = forgotten.len();
         report
             .other

@@ -557,6 +557,16 @@ pub fn run(
 ) -> Result<Report, RunError> {
     let Cancel { flag: cancel, arm } = cancel;
     let _shared = cache.lock_shared()?;
+    match cache.publish_pending() {
+        Ok(0) => {}
+        Ok(n) => reporter.line(&format!(
+            "uploaded {n} result(s) that an earlier run computed but did not upload"
+        )),
+        // The stages' own lookups on the remote say more, or succeed without it.
+        Err(e) => reporter.line(&format!(
+            "warning: cannot upload what an earlier run left to upload yet: {e}"
+        )),
+    }
     let previous = cache.read_run(&plan.pipeline, &record_file(plan), plan.variant_label());
     let n = plan.stages.len();
     #[derive(Clone, PartialEq)]

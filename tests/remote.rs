@@ -4,8 +4,16 @@
 mod common;
 
 use std::path::Path;
+use std::sync::atomic::AtomicBool;
 
 use common::{Project, Ran, SMALL};
+use volgrasp::cache::{Cache, CacheError};
+use volgrasp::executor::Local;
+use volgrasp::pipeline::PipelineFile;
+use volgrasp::progress::Reporter;
+use volgrasp::remote::Remote;
+use volgrasp::store::{Listed, Store};
+use volgrasp::{Registry, run};
 
 fn files_under(dir: &Path) -> Vec<std::path::PathBuf> {
     walkdir::WalkDir::new(dir)
@@ -195,6 +203,82 @@ fn an_unreachable_remote_fails_clearly_and_loses_nothing() {
     assert_eq!(p.run(&["--cache", "a", "verify"]).code, 0);
     // Without the remote the same cache runs.
     assert_eq!(p.run(&["--cache", "a", "run", "p.toml"]).code, 0);
+}
+
+/// A remote that answers lookups but refuses every upload: a server that went away, or a
+/// run killed, between computing a stage and uploading it.
+struct RefusesUploads(Remote);
+
+impl Store for RefusesUploads {
+    fn location(&self) -> &str {
+        self.0.location()
+    }
+    fn get(&self, name: &str) -> Result<Option<Vec<u8>>, CacheError> {
+        self.0.get(name)
+    }
+    fn size(&self, name: &str) -> Result<Option<u64>, CacheError> {
+        self.0.size(name)
+    }
+    fn put_if_absent(&self, _: &str, _: &[u8]) -> Result<bool, CacheError> {
+        Err(CacheError::Remote("the upload was refused".into()))
+    }
+    fn put(&self, _: &str, _: &[u8]) -> Result<(), CacheError> {
+        Err(CacheError::Remote("the upload was refused".into()))
+    }
+    fn delete(&self, name: &str) -> Result<(), CacheError> {
+        self.0.delete(name)
+    }
+    fn list(&self, dir: &str) -> Result<Vec<Listed>, CacheError> {
+        self.0.list(dir)
+    }
+}
+
+#[test]
+fn a_result_computed_but_not_uploaded_is_uploaded_by_the_next_run() {
+    let p = Project::new();
+    let path = p.write("p.toml", SMALL);
+    let registry = Registry::builtin();
+    let plan = PipelineFile::load(&path)
+        .unwrap()
+        .plan(&registry, None)
+        .unwrap();
+    let remote_dir = p.path("remote");
+    let remote = || Remote::open(remote_dir.to_str().unwrap()).unwrap();
+    let run = |cache: &Cache| {
+        let cancel = AtomicBool::new(false);
+        let local = Local::default();
+        run::run(
+            &plan,
+            cache,
+            2,
+            &Reporter::new(),
+            run::Cancel::flag(&cancel),
+            &local,
+        )
+    };
+    let refused = run(&Cache::open(&p.path("a"))
+        .unwrap()
+        .with_remote(RefusesUploads(remote())));
+    let message = refused.unwrap_err().to_string();
+    assert!(message.contains("computed, but not uploaded"), "{message}");
+    assert!(remote().list("stages").unwrap().is_empty());
+
+    // The next run finds the result here, and uploads it before anything else.
+    let cache = Cache::open(&p.path("a")).unwrap().with_remote(remote());
+    let report = run(&cache).unwrap();
+    let uploaded = remote().list("stages").unwrap().len();
+    let computed = report.stages.iter().filter(|s| s.key.is_some()).count();
+    assert_eq!(uploaded, computed, "every computed stage is on the remote");
+    assert!(files_under(&p.path("a/pending")).is_empty());
+    // A second machine finds them all there.
+    let second = self::run(
+        &p,
+        "b",
+        remote_dir.to_str().unwrap(),
+        &["run", "p.toml", "--json"],
+    );
+    assert_eq!(second.code, 0, "{}", second.stderr);
+    second.assert_all("remote");
 }
 
 /// moto's S3 server on a loopback port, with the bucket `volgrasp-test`.
