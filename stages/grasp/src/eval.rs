@@ -179,8 +179,8 @@ impl Stage for GraspEval {
     const KIND: &'static str = "grasp.eval";
     const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
     // 2: the SDH stands back from the human palm, presses with a straight finger, and
-    // closes until its fingers touch.
-    const VERSION: u32 = 2;
+    // closes until its fingers touch. 3: the policies' tanh is computed as 2σ(2x) − 1.
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Grasp success per task and method with 95 % Wilson intervals: each method's rank-1 retrieved grasp (transferred to the Schunk hand), and a random floor, tried `trials` times on every held-out object's true mesh in a rapier3d simulation.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(

@@ -192,8 +192,9 @@ impl Stage for GraspTrain {
     type Params = RefineParams;
     const KIND: &'static str = "grasp.train";
     const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
-    // 2: the transfer and the trial of grasp.eval version 2.
-    const VERSION: u32 = 2;
+    // 2: the transfer and the trial of grasp.eval version 2. 3: the policies' tanh is
+    // computed as 2σ(2x) − 1 (other bytes, same function).
+    const VERSION: u32 = 3;
     const DOC: &'static str = "PPO refinement of retrieved grasps (the paper's §II-C): per task, a policy conditioned on the object moves the grasp point within ±3 cm and the Schunk hand's 8 joint targets, rewarded 1 when the trial on the true mesh succeeds; trained on the training split's objects.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(

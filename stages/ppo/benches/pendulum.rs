@@ -2,7 +2,11 @@
 //! step and the deterministic policy's return as training goes. `bench/ppo_sb3.py` trains
 //! Stable-Baselines3's PPO with the same settings on gymnasium's Pendulum-v1.
 //!
-//! cargo bench -p volgrasp-ppo --bench pendulum [-- STEPS SEED]
+//! cargo bench -p volgrasp-ppo --bench pendulum [-- STEPS SEED [--policy=FILE]]
+//!
+//! `--policy=FILE` writes the trained policy's weights (`ActorCritic::parameters`, as a
+//! JSON list) for `bench/ppo_sb3.py --volgrasp-policy=FILE`, which scores both policies on
+//! the same gymnasium episodes.
 
 use std::time::Instant;
 
@@ -37,6 +41,11 @@ fn main() {
             );
             next_report += 20_000;
         }
+    }
+    if let Some(file) = args.iter().find_map(|a| a.strip_prefix("--policy=")) {
+        let weights: Vec<String> = ppo.net.parameters().iter().map(f32::to_string).collect();
+        std::fs::write(file, format!("[{}]\n", weights.join(",")))
+            .unwrap_or_else(|e| panic!("writing {file}: {e}"));
     }
     println!(
         "volgrasp PPO: {} steps in {training:.1} s of training: {:.1} µs per environment step; final return {:.1}",

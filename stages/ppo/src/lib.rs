@@ -15,6 +15,7 @@ pub mod pendulum;
 
 use burn::module::{Module, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
@@ -189,6 +190,13 @@ impl Dense {
     }
 }
 
+/// tanh as 2σ(2x) − 1. burn's CPU backend evaluates `tanh` with libm's scalar `tanhf`
+/// (about 20 ns an element here), which took 40 % of a training; the logistic function
+/// goes through `expf` (about 7 ns), and the two scalings cost less than that.
+fn tanh(x: Tensor<2>) -> Tensor<2> {
+    sigmoid(x.mul_scalar(2.0)).mul_scalar(2.0).sub_scalar(1.0)
+}
+
 /// The policy (mean of a Gaussian, and its log standard deviation) and the value function.
 #[derive(Module, Debug)]
 pub struct ActorCritic {
@@ -223,8 +231,8 @@ impl ActorCritic {
     }
 
     fn mlp(layers: &[Dense; 3], x: Tensor<2>) -> Tensor<2> {
-        let h = layers[0].forward(x).tanh();
-        let h = layers[1].forward(h).tanh();
+        let h = tanh(layers[0].forward(x));
+        let h = tanh(layers[1].forward(h));
         layers[2].forward(h)
     }
 
@@ -420,10 +428,10 @@ impl<E: Environment> Ppo<E> {
         })
     }
 
-    fn batch(&self, rows: &[Vec<f32>]) -> Tensor<2> {
+    fn batch(rows: &[Vec<f32>], device: &Device) -> Tensor<2> {
         let width = rows[0].len();
         let flat: Vec<f32> = rows.iter().flatten().copied().collect();
-        Tensor::from_data(TensorData::new(flat, [rows.len(), width]), &self.device)
+        Tensor::from_data(TensorData::new(flat, [rows.len(), width]), device)
     }
 
     fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -441,10 +449,13 @@ impl<E: Environment> Ppo<E> {
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut finished = Vec::new();
         let std: Vec<f32> = Self::to_vec(self.net.log_std.val().exp());
+        // The rollout needs no gradients: the same network on the plain backend records no
+        // autodiff graph, and computes the same numbers.
+        let (policy, plain) = (self.net.valid(), Device::flex());
         for _ in 0..n_step {
-            let x = self.batch(&self.observations);
-            let mean = Self::to_vec(self.net.mean(x.clone()).detach());
-            let values = Self::to_vec(self.net.value(x).detach());
+            let x = Self::batch(&self.observations, &plain);
+            let mean = Self::to_vec(policy.mean(x.clone()));
+            let values = Self::to_vec(policy.value(x));
             for e in 0..n_env {
                 let action: Vec<f32> = (0..act)
                     .map(|k| mean[e * act + k] + std[k] * self.rng.sample::<f32, _>(StandardNormal))
@@ -476,7 +487,7 @@ impl<E: Environment> Ppo<E> {
         }
         self.steps += n_env * n_step;
         // GAE over each environment's column (rows are step-major: row = t * n_env + e).
-        let last = Self::to_vec(self.net.value(self.batch(&self.observations)).detach());
+        let last = Self::to_vec(policy.value(Self::batch(&self.observations, &plain)));
         let mut advantages = vec![0.0; n_env * n_step];
         for e in 0..n_env {
             let mut gae = 0.0;
@@ -521,9 +532,9 @@ impl<E: Environment> Ppo<E> {
                     Tensor::from_data(TensorData::new(data, [chunk.len()]), &self.device)
                 };
                 let (old_logp, adv, ret) = (pick(&logp_buf), pick(&normalized), pick(&returns));
-                let x = self.batch(&obs);
+                let x = Self::batch(&obs, &self.device);
                 let logp = log_prob(
-                    self.batch(&acts),
+                    Self::batch(&acts, &self.device),
                     self.net.mean(x.clone()),
                     self.net.log_std.val(),
                 );
@@ -569,14 +580,11 @@ impl<E: Environment> Ppo<E> {
     pub fn evaluate(&self, env: &mut E, episodes: usize, seed: u64) -> f64 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut total = 0.0;
+        let policy = self.net.valid();
         for _ in 0..episodes {
             let mut obs = env.reset(&mut rng);
             loop {
-                let action = Self::to_vec(
-                    self.net
-                        .mean(self.batch(std::slice::from_ref(&obs)))
-                        .detach(),
-                );
+                let action = policy.act(&obs);
                 let step = env.step(&action);
                 total += step.reward;
                 if step.done {
