@@ -567,3 +567,52 @@ fn grasp_training_resumes_from_the_tasks_it_finished() {
         "the checkpoint is removed once the outputs are stored"
     );
 }
+
+/// A `grasp.train` killed in the middle of a task resumes after the last update it
+/// finished, and ends with the policies and log of a run that was never interrupted.
+#[test]
+fn grasp_training_resumes_within_a_task_after_a_kill() {
+    let p = Project::new();
+    let pipeline = format!("{PIPELINE}{GRASPING}").replace("episodes = 16", "episodes = 48");
+    p.write("p.toml", &pipeline);
+    let whole = p.run(&["--cache", "a", "run", "p.toml", "refine", "--json"]);
+    assert_eq!(whole.code, 0, "{}", whole.stderr);
+    let checkpoint = p
+        .path("b/checkpoints")
+        .join(whole.key("refine"))
+        .join("ppo-lift.ckpt");
+    assert_eq!(p.run(&["--cache", "b", "run", "p.toml", "kb"]).code, 0);
+
+    let mut run = p
+        .command(&["--cache", "b", "run", "p.toml", "refine"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let written = (0..3000).any(|_| {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+        checkpoint.exists()
+    });
+    run.kill().unwrap();
+    run.wait().unwrap();
+    assert!(
+        written && checkpoint.exists(),
+        "no update was checkpointed before the kill"
+    );
+
+    let resumed = p.run(&["--cache", "b", "run", "p.toml", "refine"]);
+    assert_eq!(resumed.code, 0, "{}", resumed.stderr);
+    assert!(
+        resumed.stderr.contains("lift: resumed after update"),
+        "{}",
+        resumed.stderr
+    );
+    let show = |cache: &str, output: &str| {
+        let r = p.run(&[
+            "--cache", cache, "show", "p.toml", "refine", "--output", output, "--format", "json",
+        ]);
+        serde_json::from_str::<serde_json::Value>(&r.stdout).unwrap()
+    };
+    assert_eq!(show("b", "policies"), show("a", "policies"));
+    assert_eq!(show("b", "log"), show("a", "log"));
+}

@@ -132,6 +132,29 @@ impl Environment for GraspEnvironment {
         self.cases[self.current].observation.clone()
     }
 
+    fn save(&self) -> Vec<u8> {
+        [(self.current as u64).to_le_bytes(), self.seed.to_le_bytes()].concat()
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), String> {
+        let bad = || {
+            format!(
+                "a grasp environment's state is 16 bytes, not {}",
+                state.len()
+            )
+        };
+        let word = |k: usize| -> Result<u64, String> {
+            let bytes = state.get(8 * k..8 * k + 8).ok_or_else(bad)?;
+            Ok(u64::from_le_bytes(bytes.try_into().map_err(|_| bad())?))
+        };
+        let current = word(0)? as usize;
+        if current >= self.cases.len() {
+            return Err(format!("case {current} of {}", self.cases.len()));
+        }
+        (self.current, self.seed) = (current, word(1)?);
+        Ok(())
+    }
+
     fn step(&mut self, action: &[f32]) -> Step {
         let case = &self.cases[self.current];
         let grasp = refined(&case.grasp, action, &self.reach);
@@ -332,9 +355,33 @@ impl Stage for GraspTrain {
                 seed: 0,
             };
             let seed = ctx.rng(&[b"ppo", task.name().as_bytes()]).random::<u64>();
-            let mut ppo =
-                Ppo::new(p.ppo.clone(), p.episodes, make, seed).map_err(StageError::msg)?;
-            let mut done = 0;
+            let fresh = || Ppo::new(p.ppo.clone(), p.episodes, &make, seed);
+            let mut ppo = fresh().map_err(StageError::msg)?;
+            // Within a task, a checkpoint after every update: the learner and the log so far.
+            let partial = ctx
+                .checkpoints()
+                .map(|dir| dir.join(format!("ppo-{}.ckpt", task.name())));
+            let resumed = partial.as_deref().filter(|path| path.exists()).map(|path| {
+                let updates = read_partial(path, &mut ppo, ctx);
+                if updates.is_none() {
+                    // A resume that failed halfway may have changed the learner.
+                    ppo = fresh().map_err(StageError::msg)?;
+                }
+                Ok::<_, StageError>(updates)
+            });
+            if let Some(updates) = resumed.transpose()?.flatten() {
+                ctx.note(&format!(
+                    "{}: resumed after update {} ({} episodes) from its checkpoint",
+                    task.name(),
+                    ppo.updates,
+                    ppo.steps
+                ));
+                for (update, episodes, success) in updates {
+                    log.push(task, update, episodes, success);
+                }
+            }
+            let mut done = ppo.steps;
+            progress.advance(done as u64);
             while ppo.steps < p.episodes {
                 ctx.check_cancelled()?;
                 ppo.train_until(ppo.steps + 1, |u| {
@@ -342,6 +389,9 @@ impl Stage for GraspTrain {
                 });
                 progress.advance((ppo.steps - done) as u64);
                 done = ppo.steps;
+                if let Some(path) = &partial {
+                    write_partial(path, &ppo, &log.of(task))?;
+                }
             }
             let first = log
                 .success
@@ -361,19 +411,16 @@ impl Stage for GraspTrain {
             finished.push(FinishedTask {
                 task: task.name().to_string(),
                 parameters,
-                log: (log.task.iter().enumerate())
-                    .filter(|(_, t)| **t == task.name())
-                    .map(|(i, _)| {
-                        (
-                            log.update[i] as usize,
-                            log.episodes[i] as usize,
-                            log.success[i],
-                        )
-                    })
-                    .collect(),
+                log: log.of(task),
             });
             if let Some(path) = &checkpoint {
-                write_finished(path, &finished)?;
+                write_checked(
+                    path,
+                    &serde_json::to_vec(&finished).expect("policies serialize"),
+                )?;
+            }
+            if let Some(path) = &partial {
+                let _ = std::fs::remove_file(path);
             }
         }
         let summary = format!(
@@ -389,8 +436,8 @@ impl Stage for GraspTrain {
 }
 
 /// One task's policy, kept in the stage's checkpoint folder once trained, so that an
-/// interrupted `grasp.train` resumes at the next task (not within one: PPO's rollout
-/// state is not saved).
+/// interrupted `grasp.train` resumes at the next task; within a task, `ppo-TASK.ckpt`
+/// keeps the learner after each update.
 #[derive(Serialize, Deserialize)]
 struct FinishedTask {
     task: String,
@@ -400,28 +447,62 @@ struct FinishedTask {
 }
 
 fn read_finished(path: &std::path::Path, ctx: &Context) -> Vec<FinishedTask> {
-    let Ok(bytes) = std::fs::read(path) else {
-        return Vec::new();
-    };
-    // The last 32 bytes are the blake3 hash of the rest: a torn or damaged file is
-    // noticed, set aside and the training starts over.
-    let read = bytes
-        .split_at_checked(bytes.len().saturating_sub(32))
-        .filter(|(content, hash)| blake3::hash(content).as_bytes() == *hash)
-        .and_then(|(content, _)| serde_json::from_slice(content).ok());
-    read.unwrap_or_else(|| {
-        ctx.warn(&format!(
-            "checkpoint {} is damaged; training starts over",
-            path.display()
-        ));
-        Vec::new()
+    read_checked(path, ctx, |bytes| serde_json::from_slice(bytes).ok()).unwrap_or_default()
+}
+
+/// A task's learner and its log so far, from `path`, into `ppo`; `None` (and a fresh
+/// start) when there is none or it does not fit.
+fn read_partial<E: Environment>(
+    path: &std::path::Path,
+    ppo: &mut Ppo<E>,
+    ctx: &Context,
+) -> Option<Vec<(usize, usize, f64)>> {
+    read_checked(path, ctx, |bytes| {
+        let (len, rest) = bytes.split_at_checked(8)?;
+        let len = u64::from_le_bytes(len.try_into().ok()?) as usize;
+        let (learner, log) = rest.split_at_checked(len)?;
+        let log = serde_json::from_slice(log).ok()?;
+        ppo.resume(learner).ok().map(|()| log)
     })
 }
 
-fn write_finished(path: &std::path::Path, finished: &[FinishedTask]) -> Result<(), StageError> {
-    let mut bytes = serde_json::to_vec(finished).expect("policies serialize");
-    let hash = blake3::hash(&bytes);
-    bytes.extend_from_slice(hash.as_bytes());
+fn write_partial<E: Environment>(
+    path: &std::path::Path,
+    ppo: &Ppo<E>,
+    log: &[(usize, usize, f64)],
+) -> Result<(), StageError> {
+    let learner = ppo.checkpoint().map_err(StageError::msg)?;
+    let mut bytes = (learner.len() as u64).to_le_bytes().to_vec();
+    bytes.extend_from_slice(&learner);
+    bytes.extend(serde_json::to_vec(log).expect("the log serializes"));
+    write_checked(path, &bytes)
+}
+
+/// What `parse` makes of the checkpoint at `path`. Its last 32 bytes are the blake3 hash of
+/// the rest: a torn or damaged file is noticed, said, and the training starts over.
+fn read_checked<T>(
+    path: &std::path::Path,
+    ctx: &Context,
+    parse: impl FnOnce(&[u8]) -> Option<T>,
+) -> Option<T> {
+    let bytes = std::fs::read(path).ok()?;
+    let read = bytes
+        .split_at_checked(bytes.len().saturating_sub(32))
+        .filter(|(content, hash)| blake3::hash(content).as_bytes() == *hash)
+        .and_then(|(content, _)| parse(content));
+    if read.is_none() {
+        ctx.warn(&format!(
+            "checkpoint {} is damaged or does not fit this training; training starts over",
+            path.display()
+        ));
+    }
+    read
+}
+
+/// Writes `content` and its hash to `path`, atomically.
+fn write_checked(path: &std::path::Path, content: &[u8]) -> Result<(), StageError> {
+    let mut bytes = content.to_vec();
+    bytes.extend_from_slice(blake3::hash(content).as_bytes());
     let io = |e: std::io::Error| {
         StageError::msg(format!("cannot write checkpoint {}: {e}", path.display()))
     };
@@ -480,6 +561,17 @@ impl LogRows {
         self.update.push(update as u32);
         self.episodes.push(episodes as u32);
         self.success.push(success);
+    }
+
+    /// The rows of `task`: (update, episodes, success).
+    fn of(&self, task: Task) -> Vec<(usize, usize, f64)> {
+        (self.task.iter().enumerate())
+            .filter(|(_, t)| **t == task.name())
+            .map(|(i, _)| {
+                let (update, episodes) = (self.update[i] as usize, self.episodes[i] as usize);
+                (update, episodes, self.success[i])
+            })
+            .collect()
     }
 
     fn table(self) -> Result<RecordBatch, StageError> {

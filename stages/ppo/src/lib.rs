@@ -7,14 +7,17 @@
 //! `GradientClipping::Norm` clips each parameter tensor apart).
 //!
 //! Everything random comes from one seeded ChaCha stream (initial weights, resets, action
-//! noise, minibatch order), so a training is the same bytes for the same seed on the CPU.
+//! noise, minibatch order), so a training is the same bytes for the same seed on the CPU;
+//! [`Ppo::checkpoint`] and [`Ppo::resume`] carry a training across processes, so that a
+//! resumed one is the same bytes as one that was never interrupted.
 //! [`pendulum`] is gymnasium's Pendulum, on which the tests check that the algorithm
 //! really learns.
 
 pub mod pendulum;
 
-use burn::module::{Module, Param};
+use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::seq::SliceRandom;
@@ -31,6 +34,9 @@ pub trait Environment {
     fn reset(&mut self, rng: &mut ChaCha8Rng) -> Vec<f32>;
     /// Applies an action (unbounded: the environment clips or squashes it).
     fn step(&mut self, action: &[f32]) -> Step;
+    /// Its state mid-episode, for a checkpoint; [`Environment::restore`] takes it back.
+    fn save(&self) -> Vec<u8>;
+    fn restore(&mut self, state: &[u8]) -> Result<(), String>;
 }
 
 /// What one step returned.
@@ -397,6 +403,33 @@ pub struct Ppo<E: Environment> {
     pub updates: usize,
 }
 
+/// What a checkpoint keeps besides the network and the optimizer.
+#[derive(Serialize, Deserialize)]
+struct TrainingState {
+    rng_seed: [u8; 32],
+    rng_stream: u64,
+    /// A u128, as text (JSON numbers are not that wide everywhere).
+    rng_word_pos: String,
+    observations: Vec<Vec<f32>>,
+    episode_returns: Vec<f64>,
+    envs: Vec<Vec<u8>>,
+    steps: usize,
+    updates: usize,
+}
+
+/// Gives a network's parameters the ids 1, 2, … in traversal order. burn draws them at
+/// random, and Adam's state is keyed by them: a resumed training rebuilds the network, and
+/// must find the ids its optimizer state names.
+struct Renumber(u64);
+
+impl ModuleMapper for Renumber {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (_, tensor, mapper) = param.consume();
+        self.0 += 1;
+        Param::from_mapped_value(ParamId::from(self.0), tensor, mapper)
+    }
+}
+
 impl<E: Environment> Ppo<E> {
     /// A learner with `params.envs` environments made by `make_env`, seeded by `seed`,
     /// whose step size decays linearly to 0 over `horizon` environment steps.
@@ -411,7 +444,8 @@ impl<E: Environment> Ppo<E> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut envs: Vec<E> = (0..params.envs).map(&mut make_env).collect();
         let (obs, act) = (envs[0].observation_size(), envs[0].action_size());
-        let net = ActorCritic::new(obs, act, params.hidden, &mut rng, &device);
+        let net =
+            ActorCritic::new(obs, act, params.hidden, &mut rng, &device).map(&mut Renumber(0));
         let observations = envs.iter_mut().map(|e| e.reset(&mut rng)).collect();
         Ok(Ppo {
             optimizer: AdamConfig::new().with_epsilon(1e-5).init(),
@@ -575,6 +609,85 @@ impl<E: Environment> Ppo<E> {
         }
     }
 
+    /// Everything [`Ppo::resume`] needs to go on from here: the network, Adam's moments,
+    /// the random stream's position, the environments mid-episode and the counters.
+    pub fn checkpoint(&self) -> Result<Vec<u8>, String> {
+        let net = (self.net.clone().into_record().into_bytes())
+            .map_err(|e| format!("cannot serialise the network: {e}"))?;
+        let optimizer = (self.optimizer.into_bytes())
+            .map_err(|e| format!("cannot serialise the optimizer: {e}"))?;
+        let state = TrainingState {
+            rng_seed: self.rng.get_seed(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+            observations: self.observations.clone(),
+            episode_returns: self.episode_returns.clone(),
+            envs: self.envs.iter().map(Environment::save).collect(),
+            steps: self.steps,
+            updates: self.updates,
+        };
+        let state = serde_json::to_vec(&state).expect("the state serialises");
+        let mut bytes = Vec::new();
+        for section in [&net[..], &optimizer[..], &state] {
+            bytes.extend_from_slice(&(section.len() as u64).to_le_bytes());
+            bytes.extend_from_slice(section);
+        }
+        Ok(bytes)
+    }
+
+    /// Goes on from a [`Ppo::checkpoint`] of a learner made with the same params,
+    /// environments and seed.
+    pub fn resume(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let mut rest = bytes;
+        let mut sections = Vec::new();
+        while !rest.is_empty() {
+            let (len, tail) = rest.split_at_checked(8).ok_or("a truncated checkpoint")?;
+            let len = u64::from_le_bytes(len.try_into().expect("8 bytes")) as usize;
+            let (section, tail) = tail.split_at_checked(len).ok_or("a truncated checkpoint")?;
+            sections.push(section);
+            rest = tail;
+        }
+        let [net, optimizer, state] = sections[..] else {
+            return Err(format!(
+                "a checkpoint of 3 sections, not {}",
+                sections.len()
+            ));
+        };
+        let state: TrainingState =
+            serde_json::from_slice(state).map_err(|e| format!("its state: {e}"))?;
+        if state.envs.len() != self.envs.len() || state.observations.len() != self.envs.len() {
+            return Err(format!(
+                "it has {} environments, this training {}",
+                state.envs.len(),
+                self.envs.len()
+            ));
+        }
+        let record = ModuleRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(net.to_vec()))
+            .map_err(|e| format!("its network: {e}"))?;
+        let net = (self.net.clone().try_load_record(record))
+            .map_err(|e| format!("its network does not fit this one: {e}"))?;
+        let optimizer = (self.optimizer.clone())
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(optimizer.to_vec()))
+            .map_err(|e| format!("its optimizer state: {e}"))?;
+        for (env, saved) in self.envs.iter_mut().zip(&state.envs) {
+            env.restore(saved)?;
+        }
+        let mut rng = ChaCha8Rng::from_seed(state.rng_seed);
+        rng.set_stream(state.rng_stream);
+        rng.set_word_pos(
+            (state.rng_word_pos.parse())
+                .map_err(|_| format!("its random stream position {:?}", state.rng_word_pos))?,
+        );
+        self.net = net;
+        self.optimizer = optimizer;
+        self.rng = rng;
+        self.observations = state.observations;
+        self.episode_returns = state.episode_returns;
+        self.steps = state.steps;
+        self.updates = state.updates;
+        Ok(())
+    }
+
     /// The mean return of the deterministic policy (its mean action) over `episodes`
     /// episodes of a fresh environment seeded by `seed`.
     pub fn evaluate(&self, env: &mut E, episodes: usize, seed: u64) -> f64 {
@@ -662,6 +775,49 @@ mod tests {
         };
         assert_eq!(run(5), run(5));
         assert_ne!(run(5), run(6));
+    }
+
+    #[test]
+    fn a_resumed_training_ends_with_the_weights_of_an_uninterrupted_one() {
+        let small = PpoParams {
+            steps_per_env: 64,
+            epochs: 2,
+            ..PpoParams::default()
+        };
+        let make = || Ppo::new(small.clone(), 1536, |_| Pendulum::default(), 9).unwrap();
+        let mut whole = make();
+        whole.train_until(512, |_| {});
+        let checkpoint = whole.checkpoint().unwrap();
+        whole.train_until(1024, |_| {});
+
+        // Another process: a learner made the same way, then the checkpoint.
+        let mut resumed = make();
+        resumed.resume(&checkpoint).unwrap();
+        assert_eq!(resumed.steps, 512);
+        resumed.train_until(1024, |_| {});
+        assert_eq!(resumed.net.parameters(), whole.net.parameters());
+        // And once more from the resumed one. (The checkpoints' bytes may differ: burn
+        // writes the optimizer's states in no fixed order. What they hold does not.)
+        let mut again = make();
+        again.resume(&resumed.checkpoint().unwrap()).unwrap();
+        again.train_until(1536, |_| {});
+        whole.train_until(1536, |_| {});
+        assert_eq!(again.net.parameters(), whole.net.parameters());
+
+        let mut other = make();
+        assert!(other.resume(&checkpoint[..checkpoint.len() - 3]).is_err());
+        let mut fewer = Ppo::new(
+            PpoParams {
+                envs: 2,
+                ..small.clone()
+            },
+            1024,
+            |_| Pendulum::default(),
+            9,
+        )
+        .unwrap();
+        let e = fewer.resume(&checkpoint).unwrap_err();
+        assert!(e.contains("4 environments"), "{e}");
     }
 
     #[test]

@@ -50,6 +50,26 @@ impl Environment for Pendulum {
         self.observation()
     }
 
+    fn save(&self) -> Vec<u8> {
+        [
+            self.theta.to_le_bytes(),
+            self.speed.to_le_bytes(),
+            (self.t as u64).to_le_bytes(),
+        ]
+        .concat()
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), String> {
+        let word = |k: usize| -> Result<[u8; 8], String> {
+            (state.get(8 * k..8 * k + 8).and_then(|w| w.try_into().ok()))
+                .ok_or_else(|| format!("a pendulum's state is 24 bytes, not {}", state.len()))
+        };
+        self.theta = f64::from_le_bytes(word(0)?);
+        self.speed = f64::from_le_bytes(word(1)?);
+        self.t = u64::from_le_bytes(word(2)?) as usize;
+        Ok(())
+    }
+
     fn step(&mut self, action: &[f32]) -> Step {
         let u = (action[0] as f64).clamp(-MAX_TORQUE, MAX_TORQUE);
         let cost = normalize(self.theta).powi(2) + 0.1 * self.speed.powi(2) + 0.001 * u * u;
