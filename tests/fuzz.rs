@@ -6,14 +6,12 @@
 mod common;
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
 
 use common::{Project, SMALL};
 use proptest::prelude::*;
+use volgrasp::Registry;
 use volgrasp::cache::Cache;
-use volgrasp::pipeline::{PipelineFile, Plan};
-use volgrasp::progress::Reporter;
-use volgrasp::{Registry, run};
+use volgrasp::pipeline::PipelineFile;
 
 /// A fixed seed, so the suite is the same test on every run (set PROPTEST_RNG_SEED to
 /// explore others: `PROPTEST_RNG_SEED=123 cargo test --test fuzz`).
@@ -212,14 +210,10 @@ proptest! {
 /// A cache with one run of the small pipeline in it, and a list of its files.
 fn filled_cache() -> (Project, Vec<std::path::PathBuf>) {
     let p = Project::new();
-    let path = p.write("p.toml", SMALL);
-    let registry = Registry::builtin();
-    let plan = PipelineFile::load(&path)
-        .unwrap()
-        .plan(&registry, None)
-        .unwrap();
+    p.write("p.toml", SMALL);
+    let plan = p.plan("p.toml", &Registry::builtin());
     let cache = Cache::open(&p.path("cache")).unwrap();
-    run_locally(&plan, &cache).unwrap();
+    common::run_here(&plan, &cache, 2).unwrap();
     let files = walkdir::WalkDir::new(p.path("cache"))
         .into_iter()
         .flatten()
@@ -254,7 +248,7 @@ fn damaged_cache_files_are_found_by_verify_and_never_used() {
             let cache = Cache::open_existing(&p.path("cache")).unwrap();
             let _ = cache.verify(false);
             // A rerun never trusts the damaged file: it recomputes or fails cleanly.
-            let _ = run_locally(&plan, &cache);
+            let _ = common::run_here(&plan, &cache, 2);
             let _ = cache.gc(true, 1);
             let _ = cache.verify(true);
             std::fs::write(&files[i], &originals[i]).unwrap();
@@ -268,19 +262,7 @@ fn damaged_cache_files_are_found_by_verify_and_never_used() {
     // After all that damage, repaired and rerun, the cache is whole again.
     let cache = Cache::open_existing(&p.path("cache")).unwrap();
     let _ = cache.verify(true);
-    run_locally(&plan, &cache).unwrap();
+    common::run_here(&plan, &cache, 2).unwrap();
     let report = cache.verify(false).unwrap();
     assert!(report.bad.is_empty(), "{:?}", report.bad);
-}
-
-/// Runs `plan` in this process, on two threads, never cancelled.
-fn run_locally(plan: &Plan, cache: &Cache) -> Result<run::Report, run::RunError> {
-    run::run(
-        plan,
-        cache,
-        2,
-        &Reporter::new(),
-        run::Cancel::flag(&AtomicBool::new(false)),
-        &volgrasp::executor::Local::default(),
-    )
 }

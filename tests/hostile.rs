@@ -6,14 +6,11 @@
 mod common;
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
 
 use common::{Project, SMALL};
+use volgrasp::Registry;
 use volgrasp::api::{Context, Inputs, Outputs, ParamError, Slot, Stage, StageError};
 use volgrasp::cache::Cache;
-use volgrasp::pipeline::PipelineFile;
-use volgrasp::progress::Reporter;
-use volgrasp::{Registry, run};
 
 fn check_fails_with(pipeline: &str, needle: &str) {
     let p = Project::new();
@@ -324,26 +321,15 @@ impl Stage for Panics {
 #[test]
 fn a_panicking_stage_fails_alone_and_releases_its_lock() {
     let p = Project::new();
-    let path = p.write(
+    p.write(
         "p.toml",
         "[stage.boom]\nkind = \"test.panics\"\n[stage.objects]\nkind = \"objects\"\nper_category = 1\nsegments = 8\n",
     );
-    let registry = Registry::builtin().with(Panics);
-    let file = PipelineFile::load(&path).unwrap();
-    let plan = file.plan(&registry, None).unwrap();
+    let plan = p.plan("p.toml", &Registry::builtin().with(Panics));
     let cache = Cache::open(&p.path("cache")).unwrap();
-    let cancel = AtomicBool::new(false);
     for _ in 0..2 {
         // Twice: a lock left held would make the second run wait forever.
-        let err = run::run(
-            &plan,
-            &cache,
-            2,
-            &Reporter::new(),
-            run::Cancel::flag(&cancel),
-            &volgrasp::executor::Local::default(),
-        )
-        .unwrap_err();
+        let err = common::run_here(&plan, &cache, 2).unwrap_err();
         let message = err.to_string();
         assert!(
             message.contains("stage `boom` failed") && message.contains("panicked"),
@@ -394,24 +380,12 @@ fn gc_keeps_the_checkpoints_a_rerun_can_resume_and_removes_abandoned_ones() {
     let p = Project::new();
     let registry = Registry::builtin().with(Checkpointing);
     let cache = Cache::open(&p.path("cache")).unwrap();
-    let cancel = AtomicBool::new(false);
     let run_with = |params: &str| {
-        let path = p.write(
+        p.write(
             "p.toml",
             &format!("[stage.train]\nkind = \"test.checkpointing\"\n{params}\n"),
         );
-        let plan = PipelineFile::load(&path)
-            .unwrap()
-            .plan(&registry, None)
-            .unwrap();
-        run::run(
-            &plan,
-            &cache,
-            1,
-            &Reporter::new(),
-            run::Cancel::flag(&cancel),
-            &volgrasp::executor::Local::default(),
-        )
+        common::run_here(&p.plan("p.toml", &registry), &cache, 1)
     };
     let checkpoints = || {
         std::fs::read_dir(p.path("cache/checkpoints"))

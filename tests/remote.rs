@@ -4,16 +4,12 @@
 mod common;
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
 
 use common::{Project, Ran, SMALL};
+use volgrasp::Registry;
 use volgrasp::cache::{Cache, CacheError};
-use volgrasp::executor::Local;
-use volgrasp::pipeline::PipelineFile;
-use volgrasp::progress::Reporter;
 use volgrasp::remote::Remote;
 use volgrasp::store::{Listed, Store};
-use volgrasp::{Registry, run};
 
 fn files_under(dir: &Path) -> Vec<std::path::PathBuf> {
     walkdir::WalkDir::new(dir)
@@ -236,26 +232,11 @@ impl Store for RefusesUploads {
 #[test]
 fn a_result_computed_but_not_uploaded_is_uploaded_by_the_next_run() {
     let p = Project::new();
-    let path = p.write("p.toml", SMALL);
-    let registry = Registry::builtin();
-    let plan = PipelineFile::load(&path)
-        .unwrap()
-        .plan(&registry, None)
-        .unwrap();
+    p.write("p.toml", SMALL);
+    let plan = p.plan("p.toml", &Registry::builtin());
     let remote_dir = p.path("remote");
     let remote = || Remote::open(remote_dir.to_str().unwrap()).unwrap();
-    let run = |cache: &Cache| {
-        let cancel = AtomicBool::new(false);
-        let local = Local::default();
-        run::run(
-            &plan,
-            cache,
-            2,
-            &Reporter::new(),
-            run::Cancel::flag(&cancel),
-            &local,
-        )
-    };
+    let run = |cache: &Cache| common::run_here(&plan, cache, 2);
     let refused = run(&Cache::open(&p.path("a"))
         .unwrap()
         .with_remote(RefusesUploads(remote())));

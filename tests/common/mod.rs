@@ -5,6 +5,11 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::atomic::AtomicBool;
+
+use volgrasp::cache::Cache;
+use volgrasp::pipeline::{PipelineFile, Plan};
+use volgrasp::{Registry, run};
 
 pub struct Project {
     pub dir: tempfile::TempDir,
@@ -107,7 +112,25 @@ in = { objects = "objects" }
 "voxels.size" = 24
 "#;
 
+/// Runs `plan` on `cache` in this process, as `volgrasp run` does (without Ctrl-C).
+pub fn run_here(plan: &Plan, cache: &Cache, jobs: usize) -> Result<run::Report, run::RunError> {
+    run::run(
+        plan,
+        cache,
+        jobs,
+        &volgrasp::progress::Reporter::new(),
+        run::Cancel::flag(&AtomicBool::new(false)),
+        &volgrasp::executor::Local::default(),
+    )
+}
+
 impl Project {
+    /// The base plan of the pipeline file `name` in this project.
+    pub fn plan(&self, name: &str, registry: &Registry) -> Plan {
+        let file = PipelineFile::load(&self.path(name)).unwrap();
+        file.plan(registry, None).unwrap()
+    }
+
     pub fn new() -> Self {
         Project {
             dir: tempfile::tempdir().unwrap(),
