@@ -386,7 +386,7 @@ impl Cache {
     /// Where `volgrasp report` writes the report of a pipeline variant by default. Reports
     /// are derived files: `gc` leaves them alone, and deleting one loses nothing.
     pub fn report_dir(&self, pipeline: &str, variant: &str) -> PathBuf {
-        (self.local).path(&format!(
+        self.local.path(&format!(
             "reports/{}/{}",
             file_safe(pipeline),
             file_safe(variant)
@@ -395,11 +395,10 @@ impl Cache {
 
     /// What the stage that computed `key` said while it ran (`show --log`).
     pub fn read_log(&self, key: &str) -> Option<String> {
-        let bytes = self
-            .local
-            .get(&log_name(is_hash(key).then_some(key)?))
-            .ok()??;
-        String::from_utf8(bytes).ok()
+        if !is_hash(key) {
+            return None;
+        }
+        String::from_utf8(self.local.get(&log_name(key)).ok()??).ok()
     }
 
     pub fn write_log(&self, key: &str, text: &str) -> Result<(), CacheError> {
@@ -849,7 +848,9 @@ impl Cache {
     /// The files under `dir`, never following a symbolic link (a link is listed as a file:
     /// removing it removes the link, not what it points to).
     fn files_under(&self, dir: &str) -> Result<Vec<PathBuf>, CacheError> {
-        Ok((self.local.list(dir)?)
+        Ok(self
+            .local
+            .list(dir)?
             .into_iter()
             .map(|l| self.local.path(&l.name))
             .collect())
