@@ -1,6 +1,8 @@
-"""The network of `cargo bench -p volgrasp-rgan` (the `rgan.train` defaults: width 16,
+"""The first network of `cargo bench -p volgrasp-rgan` (the `rgan.train` defaults: width 16,
 latent 512, hidden 512, LSTM, 32³) in PyTorch on the CPU, timed the same way: one training
-step (generator and discriminator, batch 8, 5 views) and inference per object.
+step as `rgan.train`'s `train_step` takes it (the discriminator's, then the generator's on
+the occupied-weighted cross-entropy plus 0.05 x the adversarial term; Adam with beta1 0.5,
+eps 1e-8) at batch 8 of 5 views, and inference per object.
 
     bench/.venv/bin/pip install torch==2.15.0
     cargo bench -p volgrasp-rgan && bench/.venv/bin/python bench/rgan_torch.py
@@ -82,17 +84,30 @@ count = lambda m: sum(p.numel() for p in m.parameters())
 print(f"network: generator {count(g)} parameters, discriminator {count(d)}; {torch.get_num_threads()} threads")
 views = (torch.rand(8, 5, M, M, M) < 0.05).float()
 truth = (torch.rand(8, M, M, M) < 0.2).float()
-opt_g, opt_d = torch.optim.Adam(g.parameters(), 1e-3), torch.optim.Adam(d.parameters(), 1e-4)
+# rgan.train's Adam: beta1 0.5, eps 1e-8; step sizes 1e-3 (G) and 1e-4 (D).
+adam = lambda params, lr: torch.optim.Adam(params, lr, betas=(0.5, 0.999), eps=1e-8)
+opt_g, opt_d = adam(g.parameters(), 1e-3), adam(d.parameters(), 1e-4)
+OCCUPIED_WEIGHT, ADVERSARIAL_WEIGHT = 2.0, 0.05
+
+
+def weighted_bce(logits, truth):
+    """rgan.train's reconstruction loss: cross-entropy on logits, occupied voxels weighted."""
+    softplus_neg = torch.log1p(torch.exp(-logits.abs())) + (-logits).clamp_min(0)
+    weight = truth * (OCCUPIED_WEIGHT - 1) + 1
+    return ((1 - truth) * logits + weight * softplus_neg).mean()
 
 
 def step():
-    fake = torch.sigmoid(g(views))
-    d_loss = d(fake.detach()).mean() - d(truth).mean()
+    """rgan.train's train_step: the discriminator's step, then the generator's."""
+    logits = g(views)
+    reconstruction = weighted_bce(logits, truth)
+    d_loss = d(torch.sigmoid(logits).detach()).mean() - d(truth).mean()
     opt_d.zero_grad()
     d_loss.backward()
     opt_d.step()
-    bce = -(fake.clamp(1e-6, 1 - 1e-6).log() * truth).mean()
-    loss = bce - 0.05 * d(fake).mean()
+    real = d(truth).mean().detach()
+    adversarial = real - d(torch.sigmoid(logits)).mean()
+    loss = reconstruction + ADVERSARIAL_WEIGHT * adversarial
     opt_g.zero_grad()
     loss.backward()
     opt_g.step()

@@ -23,7 +23,7 @@ pub use data::{Example, examples};
 pub use model::{Aggregation, Discriminator, Generator, NetworkConfig};
 pub use reconstruct::Reconstruct;
 pub use record::{init_networks, load_generator, model_table};
-pub use train::{RganTrain, TrainParams, mean_iou, train};
+pub use train::{Optimizers, RganTrain, StepLosses, TrainParams, mean_iou, train, train_step};
 
 use burn::tensor::Device;
 

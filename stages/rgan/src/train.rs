@@ -327,17 +327,76 @@ fn weighted_bce(logits: Tensor<4>, truth: Tensor<4>, occupied_weight: f64) -> Te
     (truth.neg().add_scalar(1.0) * logits + weight * softplus_neg).mean()
 }
 
+/// The losses of one training step (the adversarial ones 0 without a discriminator).
+pub struct StepLosses {
+    pub reconstruction: f64,
+    pub adversarial: f64,
+    pub discriminator: f64,
+}
+
+/// One step of `rgan.train` on a batch of views `x` [b, n, m, m, m] and truths `y`
+/// [b, m, m, m]: the discriminator's first when `p.adversarial_weight` > 0, then the
+/// generator's on the weighted cross-entropy (plus the adversarial term), each at `decay`
+/// times its step size. `cargo bench -p volgrasp-rgan` times exactly this.
+pub fn train_step(
+    generator: Generator,
+    mut discriminator: Discriminator,
+    optimizers: &mut Optimizers,
+    x: Tensor<5>,
+    y: Tensor<4>,
+    p: &TrainParams,
+    decay: f64,
+) -> (Generator, Discriminator, StepLosses) {
+    let mut losses = StepLosses {
+        reconstruction: 0.0,
+        adversarial: 0.0,
+        discriminator: 0.0,
+    };
+    let logits = generator.logits(x);
+    let reconstruction = weighted_bce(logits.clone(), y.clone(), p.occupied_weight);
+    losses.reconstruction = scalar(reconstruction.clone());
+    let loss = if p.adversarial_weight > 0.0 {
+        let fake = sigmoid(logits.clone()).detach();
+        let d_loss = discriminator.forward(fake).mean() - discriminator.forward(y.clone()).mean();
+        losses.discriminator = scalar(d_loss.clone());
+        let grads = GradientsParams::from_grads(d_loss.backward(), &discriminator);
+        discriminator = optimizers.discriminator.step(
+            p.discriminator_learning_rate * decay,
+            discriminator,
+            grads,
+        );
+        let real = discriminator.forward(y).mean().detach();
+        let adversarial_loss = real - discriminator.forward(sigmoid(logits)).mean();
+        losses.adversarial = scalar(adversarial_loss.clone());
+        reconstruction + adversarial_loss.mul_scalar(p.adversarial_weight)
+    } else {
+        reconstruction
+    };
+    let grads = GradientsParams::from_grads(loss.backward(), &generator);
+    let generator = optimizers
+        .generator
+        .step(p.learning_rate * decay, generator, grads);
+    (generator, discriminator, losses)
+}
+
 fn scalar(t: Tensor<1>) -> f64 {
     t.into_scalar::<f32>() as f64
 }
 
-struct Optimizers {
+/// `rgan.train`'s Adam, one for each network.
+pub struct Optimizers {
     generator: ModuleOptimizer,
     discriminator: ModuleOptimizer,
 }
 
+impl Default for Optimizers {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl Optimizers {
-    fn new() -> Self {
+    pub fn new() -> Self {
         // β1 = 0.5 as GANs are usually trained; ε as in PyTorch rather than burn's 1e-5.
         let adam = || AdamConfig::new().with_beta_1(0.5).with_epsilon(1e-8).init();
         Optimizers {
@@ -419,32 +478,12 @@ pub fn train(
                 .collect();
             let x = views_tensor(&batch, p.free_space, &device);
             let y = truth_tensor(&batch, &device);
-
-            let logits = generator.logits(x);
-            let reconstruction = weighted_bce(logits.clone(), y.clone(), p.occupied_weight);
-            reconstruction_sum += scalar(reconstruction.clone());
-            let loss = if adversarial {
-                let fake = sigmoid(logits.clone()).detach();
-                let d_loss =
-                    discriminator.forward(fake).mean() - discriminator.forward(y.clone()).mean();
-                discriminator_sum += scalar(d_loss.clone());
-                let grads = GradientsParams::from_grads(d_loss.backward(), &discriminator);
-                discriminator = optimizers.discriminator.step(
-                    p.discriminator_learning_rate * decay,
-                    discriminator,
-                    grads,
-                );
-                let real = discriminator.forward(y).mean().detach();
-                let adversarial_loss = real - discriminator.forward(sigmoid(logits)).mean();
-                adversarial_sum += scalar(adversarial_loss.clone());
-                reconstruction + adversarial_loss.mul_scalar(p.adversarial_weight)
-            } else {
-                reconstruction
-            };
-            let grads = GradientsParams::from_grads(loss.backward(), &generator);
-            generator = optimizers
-                .generator
-                .step(p.learning_rate * decay, generator, grads);
+            let losses;
+            (generator, discriminator, losses) =
+                train_step(generator, discriminator, &mut optimizers, x, y, p, decay);
+            reconstruction_sum += losses.reconstruction;
+            adversarial_sum += losses.adversarial;
+            discriminator_sum += losses.discriminator;
             progress.advance(1);
         }
         let n = steps_per_epoch as f64;
