@@ -65,8 +65,7 @@ pub trait Executor: Sync {
 /// Computes in this process, the default. The running stages share the machine's cores.
 #[derive(Default)]
 pub struct Local {
-    /// Made on the first computation: a run that finds everything cached never reads
-    /// the machine's CPU quota.
+    /// Made when the first stage computes.
     budget: OnceLock<CpuBudget>,
 }
 
