@@ -54,10 +54,29 @@ mkdir "$work/make"
 } > "$work/make/Makefile"
 make -s -C "$work/make" > /dev/null
 
+# volgrasp, its bare start and make in turn, 41 rounds, so that the machine's load shifts
+# each alike; then DVC alone (it takes a second a run).
+echo "no-op rerun, 20-stage chain (41 interleaved rounds: min, median):"
+python3 - "$root/target/release/volgrasp" "$work" <<'PY'
+import subprocess, sys, time
+volgrasp, work = sys.argv[1], sys.argv[2]
+commands = {
+    "volgrasp": [volgrasp, "run", f"{work}/chain20.toml", "--cache", f"{work}/vg-cache"],
+    "volgrasp --version": [volgrasp, "--version"],
+    "make": ["make", "-s", "-C", f"{work}/make"],
+    "make --version": ["make", "--version"],
+}
+walls = {name: [] for name in commands}
+for _ in range(41):
+    for name, command in commands.items():
+        t = time.perf_counter()
+        subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+        walls[name].append(time.perf_counter() - t)
+for name, w in walls.items():
+    w.sort()
+    print(f"  {name:19} {w[0] * 1000:6.2f} ms  {w[20] * 1000:6.2f} ms")
+PY
 echo "no-op rerun, 20-stage chain (median of 11):"
-printf '  volgrasp           '; measure "$root/target/release/volgrasp" run "$work/chain20.toml" --cache "$work/vg-cache"
-printf '  volgrasp --version '; measure "$root/target/release/volgrasp" --version
-printf '  make               '; measure make -s -C "$work/make"
 printf '  dvc repro          '; measure "$root/bench/.venv/bin/dvc" repro -q
 echo "no-op rerun of long chains, volgrasp alone (median of 11):"
 for n in 1000 4000; do

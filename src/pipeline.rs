@@ -21,6 +21,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use petgraph::graph::DiGraph;
+use serde::Deserialize;
 use toml::de::{DeTable, DeValue};
 use volgrasp_api::{DynStage, Resources};
 
@@ -441,7 +442,10 @@ impl PipelineFile {
                 return Err(Errors(vec![diag(span, message)]));
             }
         };
-        let values: toml::Table = toml::from_str(&text).map_err(|e| {
+        // The values from the document already parsed (parsing it again was a tenth of a
+        // no-op rerun).
+        let values = toml::Table::deserialize(toml::de::Deserializer::from(doc.clone()));
+        let values: toml::Table = values.map_err(|e| {
             Errors(vec![diag(
                 e.span().unwrap_or(0..0),
                 e.message().to_string(),
