@@ -619,6 +619,13 @@ impl Cache {
         Ok(published)
     }
 
+    /// Whether the result of `key` was computed with the remote and is not uploaded yet.
+    pub fn upload_pending(&self, key: &str) -> bool {
+        self.remote.is_some()
+            && is_hash(key)
+            && matches!(self.local.size(&format!("{PENDING}/{key}")), Ok(Some(_)))
+    }
+
     fn upload(&self, remote: &dyn Store, manifest: &Manifest) -> Result<usize, CacheError> {
         let mut written = 0;
         for a in manifest.outputs.values() {

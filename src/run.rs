@@ -802,6 +802,12 @@ pub fn inspect(plan: &Plan, cache: &Cache) -> (Report, Vec<Option<Manifest>>) {
                         line.state = State::Fresh;
                         line.seconds = m.seconds;
                         line.summary = m.summary.clone();
+                        if cache.upload_pending(&key) {
+                            line.reasons.push(
+                                "computed here, not uploaded yet: the next run with the remote uploads it"
+                                    .into(),
+                            );
+                        }
                         manifests[i] = Some(m);
                     }
                     None if forced => line.reasons = vec!["forced (--force)".into()],

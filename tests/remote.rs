@@ -243,6 +243,13 @@ fn a_result_computed_but_not_uploaded_is_uploaded_by_the_next_run() {
     let message = refused.unwrap_err().to_string();
     assert!(message.contains("computed, but not uploaded"), "{message}");
     assert!(remote().list("stages").unwrap().is_empty());
+    let remote_url = remote_dir.to_str().unwrap();
+    let status = self::run(&p, "a", remote_url, &["status", "p.toml"]);
+    assert!(
+        status.stdout.contains("not uploaded yet"),
+        "{}",
+        status.stdout
+    );
 
     // The next run finds the result here, and uploads it before anything else.
     let cache = Cache::open(&p.path("a")).unwrap().with_remote(remote());
