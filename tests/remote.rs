@@ -259,12 +259,7 @@ fn a_result_computed_but_not_uploaded_is_uploaded_by_the_next_run() {
     assert_eq!(uploaded, computed, "every computed stage is on the remote");
     assert!(files_under(&p.path("a/pending")).is_empty());
     // A second machine finds them all there.
-    let second = self::run(
-        &p,
-        "b",
-        remote_dir.to_str().unwrap(),
-        &["run", "p.toml", "--json"],
-    );
+    let second = self::run(&p, "b", remote_url, &["run", "p.toml", "--json"]);
     assert_eq!(second.code, 0, "{}", second.stderr);
     second.assert_all("remote");
 }
