@@ -17,6 +17,9 @@ chain() { # N: writes $work/chainN.toml and runs it once into $work/vg-cache
     for i in $(seq 1 $(($1 - 1))); do printf '\n[stage.s%d]\nkind = "split"\nin = { objects = "s%d" }\n' "$i" $((i - 1)); done
   } > "$work/chain$1.toml"
   "$root/target/release/volgrasp" run "$work/chain$1.toml" --cache "$work/vg-cache" > /dev/null 2>&1
+  # A fully cached rerun leaves its no-op memo once what it rests on has settled (src/noop.rs).
+  sleep 2.5
+  "$root/target/release/volgrasp" run "$work/chain$1.toml" --cache "$work/vg-cache" > /dev/null 2>&1
 }
 chain 20
 
@@ -31,11 +34,13 @@ mkdir "$work/dvc" && cd "$work/dvc" && git init -q && "$root/bench/.venv/bin/dvc
 } > dvc.yaml
 "$root/bench/.venv/bin/dvc" repro -q > /dev/null
 
-measure() { # prints median wall ms and median CPU s of 11 runs of "$@"
+measure() { # prints median wall ms and median CPU s of 11 runs of "$@" (removing $FORGET first)
   python3 - "$@" <<'PY'
-import resource, subprocess, sys, time
+import os, resource, shutil, subprocess, sys, time
 walls, cpus = [], []
 for _ in range(11):
+    if os.environ.get("FORGET"):
+        shutil.rmtree(os.environ["FORGET"], ignore_errors=True)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
@@ -58,17 +63,23 @@ make -s -C "$work/make" > /dev/null
 # each alike; then DVC alone (it takes a second a run).
 echo "no-op rerun, 20-stage chain (41 interleaved rounds: min, median):"
 python3 - "$root/target/release/volgrasp" "$work" <<'PY'
-import subprocess, sys, time
+import shutil, subprocess, sys, time
 volgrasp, work = sys.argv[1], sys.argv[2]
+run = [volgrasp, "run", f"{work}/chain20.toml", "--cache", f"{work}/vg-cache"]
 commands = {
-    "volgrasp": [volgrasp, "run", f"{work}/chain20.toml", "--cache", f"{work}/vg-cache"],
+    "volgrasp": run,
     "volgrasp --version": [volgrasp, "--version"],
     "make": ["make", "-s", "-C", f"{work}/make"],
     "make --version": ["make", "--version"],
+    # The first rerun after a change: no memo yet, so it plans, reads every manifest and
+    # writes the memo that the next round's rerun uses.
+    "volgrasp, no memo": run,
 }
 walls = {name: [] for name in commands}
 for _ in range(41):
     for name, command in commands.items():
+        if name == "volgrasp, no memo":
+            shutil.rmtree(f"{work}/vg-cache/noop")
         t = time.perf_counter()
         subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
         walls[name].append(time.perf_counter() - t)
@@ -82,6 +93,7 @@ echo "no-op rerun of long chains, volgrasp alone (median of 11):"
 for n in 1000 4000; do
   chain "$n"
   printf '  %4d stages        ' "$n"; measure "$root/target/release/volgrasp" run "$work/chain$n.toml" --cache "$work/vg-cache"
+  printf '  %4d, no memo      ' "$n"; FORGET="$work/vg-cache/noop" measure "$root/target/release/volgrasp" run "$work/chain$n.toml" --cache "$work/vg-cache"
 done
 # The paper pipeline's no-op, only on a cache that already holds its run (a cold one would
 # run it: hours): PAPER_CACHE=DIR bash bench/noop_rerun.sh

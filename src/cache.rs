@@ -15,6 +15,8 @@
 //!                                 their stat (src/file_index.rs)
 //!   locks/<key>.lock              held while a stage computes, so two runs compute it once
 //!   pending/<key>                 a result computed with a remote and not uploaded yet
+//!   noop/<command>.json           what a fully cached rerun of one command rested on
+//!                                 (src/noop.rs): shortcuts, which `gc` removes
 //!   tmp/                          files being written; renamed into place when complete
 //!   lock                          shared by runs, exclusive for `gc`
 //!   .volgrasp-cache               the marker: `gc` and `verify` touch no folder without it
@@ -50,6 +52,8 @@ const RUN_LOCK: &str = "lock";
 const CHECKPOINTS: &str = "checkpoints";
 /// Marks of results computed with a remote but not uploaded yet.
 const PENDING: &str = "pending";
+/// The no-op memos of src/noop.rs, one per command.
+const NOOP_MEMOS: &str = "noop";
 const README_TITLE: &str = "# volgrasp cache";
 const README: &str = "# volgrasp cache\n\nContent-addressed stage outputs (Arrow IPC files under `artifacts/`), one manifest per\nstage execution under `stages/`, the checkpoints of interrupted long stages under `checkpoints/`, and the latest run of each pipeline variant under `runs/`; `file-index.json` remembers the hashes of input files by their size and times.\nSafe to delete entirely; `volgrasp gc` removes what no recorded run uses and\n`volgrasp verify` checks every file. Read artifacts with pyarrow:\n`pyarrow.ipc.open_file(path).read_all()`.\n";
 
@@ -383,6 +387,16 @@ impl Cache {
         self.local.path(&artifact_name(hash))
     }
 
+    /// Where the manifest of stage `key` lives; `key` must have passed [`is_hash`].
+    pub fn manifest_path(&self, key: &str) -> PathBuf {
+        self.local.path(&manifest_name(key))
+    }
+
+    /// Where the latest run record of `variant` of the pipeline `pipeline` in `file` lives.
+    pub fn run_path(&self, pipeline: &str, file: &str, variant: &str) -> PathBuf {
+        self.local.path(&run_name(pipeline, file, variant))
+    }
+
     /// Where `volgrasp report` writes the report of a pipeline variant by default. Reports
     /// are derived files: `gc` leaves them alone, and deleting one loses nothing.
     pub fn report_dir(&self, pipeline: &str, variant: &str) -> PathBuf {
@@ -391,6 +405,22 @@ impl Cache {
             file_safe(pipeline),
             file_safe(variant)
         ))
+    }
+
+    /// The file whose content says which stage keys the report of a variant was drawn
+    /// from: the same keys, the same report.
+    pub fn report_stamp(&self, pipeline: &str, variant: &str) -> PathBuf {
+        self.report_dir(pipeline, variant).join(".stage-keys")
+    }
+
+    /// The no-op memo of command `id` (src/noop.rs), if there is one.
+    pub fn noop_memo(&self, id: &str) -> Option<Vec<u8>> {
+        self.local.get(&noop_memo_name(id)).ok()?
+    }
+
+    /// Keeps the no-op memo of command `id` (a shortcut: not synced to disk).
+    pub fn write_noop_memo(&self, id: &str, bytes: &[u8]) -> Result<(), CacheError> {
+        self.local.put_unsynced(&noop_memo_name(id), bytes)
     }
 
     /// What the stage that computed `key` said while it ran (`show --log`).
@@ -948,6 +978,8 @@ impl Cache {
         }
         report.other.extend(self.files_under("tmp")?);
         report.other.extend(self.files_under("locks")?);
+        // Memos are shortcuts, and what they rest on is going.
+        report.other.extend(self.files_under(NOOP_MEMOS)?);
         // A log, or a mark of a result still to upload, goes with its result.
         for dir in ["logs", PENDING] {
             report
@@ -1138,6 +1170,10 @@ fn log_name(key: &str) -> String {
 fn runs_dir_name(pipeline: &str, file: &str) -> String {
     let file_hash = blake3::hash(file.as_bytes()).to_hex();
     format!("runs/{pipeline}-{}", &file_hash[..12])
+}
+
+fn noop_memo_name(id: &str) -> String {
+    format!("{NOOP_MEMOS}/{id}.json")
 }
 
 fn run_name(pipeline: &str, file: &str, variant: &str) -> String {

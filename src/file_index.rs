@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 const RACY_SECONDS: i128 = 2;
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-struct Stat {
+pub(crate) struct Stat {
     size: u64,
     modified_ns: i128,
     changed_ns: i128,
@@ -28,6 +28,27 @@ struct Stat {
 }
 
 impl Stat {
+    /// What `stat` says of `path`, following links.
+    pub(crate) fn of_path(path: &Path) -> std::io::Result<Stat> {
+        Ok(Stat::of(&std::fs::metadata(path)?))
+    }
+
+    /// Whether the file was last changed long enough before `now` that a change to come
+    /// would move its times (see the module's "racy git").
+    pub(crate) fn settled_at(&self, now: SystemTime) -> bool {
+        let now = nanos(now).unwrap_or(0);
+        now - self.modified_ns.max(self.changed_ns) > RACY_SECONDS * 1_000_000_000
+    }
+
+    /// Feeds every field to `hasher`, so that a list of stats can be kept as one digest.
+    pub(crate) fn hash_into(&self, hasher: &mut blake3::Hasher) {
+        hasher.update(&self.size.to_le_bytes());
+        hasher.update(&self.modified_ns.to_le_bytes());
+        hasher.update(&self.changed_ns.to_le_bytes());
+        hasher.update(&self.inode.to_le_bytes());
+        hasher.update(&self.device.to_le_bytes());
+    }
+
     fn of(meta: &Metadata) -> Stat {
         #[cfg(unix)]
         {
@@ -109,13 +130,11 @@ impl FileIndex {
         {
             return Ok(entry.blake3.clone());
         }
-        let hashed_at = nanos(SystemTime::now()).unwrap_or(0);
+        let hashed_at = SystemTime::now();
         let blake3 = blake3::hash(&std::fs::read(file)?).to_hex().to_string();
         // The file may have changed while it was read; trust only a stat taken after.
         let after = Stat::of(&std::fs::metadata(file)?);
-        let settled =
-            hashed_at - after.modified_ns.max(after.changed_ns) > RACY_SECONDS * 1_000_000_000;
-        if after == stat && settled {
+        if after == stat && after.settled_at(hashed_at) {
             let mut memo = self.memo();
             let entry = Entry {
                 stat,

@@ -9,6 +9,7 @@ pub mod diagnostic;
 pub mod executor;
 pub mod export;
 mod file_index;
+mod noop;
 mod output;
 pub mod pipeline;
 pub mod progress;

@@ -472,20 +472,23 @@ fn cached_outcome(
     reporter: &Reporter,
     state: State,
 ) -> Outcome {
-    if let Some(first) = m.warnings.first() {
-        let short: String = first.chars().take(160).collect();
-        let cut = if short.len() < first.len() { "…" } else { "" };
-        let more = match m.warnings.len() {
-            1 => String::new(),
-            n => format!(" (and {} more)", n - 1),
-        };
-        reporter.line(&format!(
-            "warning: [{}] (cached) {short}{cut}{more}",
-            stage.name
-        ));
+    if let Some(line) = cached_warning(&stage.name, &m) {
+        reporter.line(&line);
     }
     let report = StageReport::of(stage, key, state, &m, Vec::new());
     Outcome::Done(Box::new(m), report)
+}
+
+/// What a cached stage says of the warnings it stored: the first, briefly.
+pub fn cached_warning(stage: &str, m: &Manifest) -> Option<String> {
+    let first = m.warnings.first()?;
+    let short: String = first.chars().take(160).collect();
+    let cut = if short.len() < first.len() { "…" } else { "" };
+    let more = match m.warnings.len() {
+        1 => String::new(),
+        n => format!(" (and {} more)", n - 1),
+    };
+    Some(format!("warning: [{stage}] (cached) {short}{cut}{more}"))
 }
 
 /// The stage's outcome if its result is already in the cache (the common case of a

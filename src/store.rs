@@ -116,6 +116,26 @@ impl Folder {
         Ok(file)
     }
 
+    /// Writes `name` whole (through `tmp/` and a rename) but does not wait for the disk:
+    /// for files whose loss costs only time, such as the no-op memos. A crash can leave
+    /// one empty or cut short, which reads as no memo.
+    pub fn put_unsynced(&self, name: &str, bytes: &[u8]) -> Result<(), CacheError> {
+        let path = self.path(name);
+        let dir = path.parent().expect("cache paths have a parent");
+        fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let tmp = self.root.join("tmp");
+        let mut temp = tempfile::Builder::new()
+            .suffix(".tmp")
+            .tempfile_in(&tmp)
+            .map_err(io_err(&tmp))?;
+        temp.write_all(bytes).map_err(io_err(temp.path()))?;
+        temp.persist(&path).map_err(|e| CacheError::Io {
+            path: path.display().to_string(),
+            source: e.error,
+        })?;
+        Ok(())
+    }
+
     /// The entries directly in folder `dir` (file or folder names), for folders that hold
     /// folders (checkpoints).
     pub fn entries(&self, dir: &str) -> Vec<String> {

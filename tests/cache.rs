@@ -485,3 +485,57 @@ fn status_tells_a_stage_that_will_rerun_from_one_that_may_stay_cached() {
         reasons("partials")
     );
 }
+
+/// The report's lines without the run's wall time, which differs between any two runs.
+fn without_wall_time(stdout: &str) -> String {
+    (stdout.lines())
+        .map(|l| match l.rsplit_once(", ") {
+            Some((counts, wall)) if wall.ends_with(" s") && counts.contains("cached") => counts,
+            _ => l,
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+#[test]
+fn a_no_op_rerun_is_answered_from_its_memo_until_something_it_rests_on_changes() {
+    let p = Project::new();
+    p.write("p.toml", SMALL);
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    // What a memo rests on must have settled, as the file index requires of what it keeps.
+    std::thread::sleep(std::time::Duration::from_millis(2200));
+    let full = p.run(&["run", "p.toml"]);
+    assert_eq!(full.code, 0, "{}", full.stderr);
+    let memos = std::fs::read_dir(p.path("cache/noop")).unwrap().count();
+    assert_eq!(memos, 1, "the fully cached run left a memo");
+
+    // Answered from the memo, the rerun opens no cache folder (the full path would make
+    // `tmp/` again) and prints what the full path printed.
+    std::fs::remove_dir(p.path("cache/tmp")).unwrap();
+    let replayed = p.run(&["run", "p.toml"]);
+    assert_eq!(replayed.code, 0, "{}", replayed.stderr);
+    assert!(!p.path("cache/tmp").exists(), "the memo answered");
+    assert_eq!(without_wall_time(&replayed.stdout), without_wall_time(&full.stdout));
+    assert_eq!(replayed.stderr, full.stderr);
+
+    // Another command (a setting) is not this one's memo.
+    let set = p.run(&["run", "p.toml", "-s", "voxels.size=20", "--json"]);
+    assert_eq!(set.state("voxels"), "executed");
+
+    // An output gone: its stage computes again.
+    let voxels = artifact_of(&p, "voxels");
+    std::fs::remove_file(&voxels).unwrap();
+    let rerun = p.run(&["run", "p.toml"]);
+    assert!(rerun.stdout.contains("1 executed"), "{}", rerun.stdout);
+
+    // The pipeline edited to the same size: the full path plans it again.
+    std::thread::sleep(std::time::Duration::from_millis(2200));
+    assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    edit(&p, "seed = 3", "seed = 4");
+    let edited = p.run(&["run", "p.toml", "--json"]);
+    edited.assert_all("executed");
+
+    // `gc` removes the memos with what they rest on.
+    assert_eq!(p.run(&["gc"]).code, 0);
+    assert!(std::fs::read_dir(p.path("cache/noop")).map_or(true, |d| d.count() == 0));
+}

@@ -53,7 +53,10 @@ pub(super) enum RowFormat {
     Json,
 }
 
+// Deferred: clap builds only the chosen command's arguments, which a no-op rerun,
+// answered in a few milliseconds, notices.
 #[derive(Subcommand)]
+#[command(defer = true)]
 pub(super) enum Command {
     /// Run a pipeline (or one variant), skipping stages whose outputs are cached.
     Run {

@@ -12,6 +12,7 @@ use clap::Parser;
 use crate::cache::{Cache, OnRemote};
 use crate::compare::{Column, compare_columns};
 use crate::executor::{Executor, ExecutorKind, Local, machine_cores};
+use crate::noop;
 use crate::output::{errln, out, outln};
 use crate::pipeline::{PipelineFile, Plan, Settings};
 use crate::progress::Reporter;
@@ -25,7 +26,8 @@ mod print;
 
 use flags::{Cli, Command, RowFormat};
 use print::{
-    dag, made_by, preview, print_report, print_status, to_csv, to_json_rows, with_output_paths,
+    dag, made_by, preview, print_report, print_results_hint, print_status, to_csv, to_json_rows,
+    with_output_paths,
 };
 
 /// The `volgrasp` program with the built-in stage kinds.
@@ -140,6 +142,31 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             jobs,
             json,
         } => {
+            let command = noop::Command {
+                pipeline: &pipeline,
+                stages: &stages,
+                variant: variant.as_deref(),
+                settings: &cli.set,
+            };
+            // The shortcut answers for the local cache alone, and only for the table.
+            let shortcut = force.is_empty()
+                && !dry_run
+                && !json
+                && cli.remote.is_none()
+                && cli.executor != Some(ExecutorKind::Slurm);
+            if shortcut {
+                let started = std::time::Instant::now();
+                if let Some(replayed) = noop::replay(&cli.cache, &command) {
+                    for line in &replayed.warnings {
+                        errln!("{line}");
+                    }
+                    let report = &replayed.report;
+                    print_report(report, Some(started.elapsed().as_secs_f64()));
+                    print_results_hint(&pipeline, &cli.cache);
+                    outln!("report: {} (unchanged)", replayed.report_page.display());
+                    return Ok(ExitCode::SUCCESS);
+                }
+            }
             let (file, full) = load_plan(&pipeline, registry, variant.as_deref(), &settings)?;
             let mut plan = full.clone();
             if !stages.is_empty() {
@@ -165,6 +192,9 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, String> {
             )?;
             if let Some(report) = report.filter(|_| !json) {
                 refresh_report(&file, &full, &report, &cache, registry);
+                if shortcut && slurm.is_none() {
+                    noop::remember(&cache, &command, &plan, &report);
+                }
             }
             Ok(code)
         }
@@ -747,8 +777,7 @@ fn refresh_report(
     registry: &Registry,
 ) {
     let dir = cache.report_dir(&plan.pipeline, plan.variant_label());
-    // The stage keys the report was drawn from: the same keys, the same report.
-    let stamp = dir.join(".stage-keys");
+    let stamp = cache.report_stamp(&plan.pipeline, plan.variant_label());
     let keys: String = ran
         .stages
         .iter()
@@ -787,11 +816,7 @@ fn run_one(
                 );
             } else {
                 print_report(&report, Some(started.elapsed().as_secs_f64()));
-                outln!(
-                    "\nresults: `volgrasp show {} STAGE` prints a stage's output; files under {}",
-                    plan.file.display(),
-                    cache.root().display()
-                );
+                print_results_hint(&plan.file, cache.root());
             }
             Ok((ExitCode::SUCCESS, Some(report)))
         }

@@ -63,6 +63,15 @@ pub(super) fn print_report(report: &Report, wall: Option<f64>) {
     out!("{}", render_report(report, wall));
 }
 
+/// The line after a run's table: where its results are.
+pub(super) fn print_results_hint(pipeline: &Path, cache: &Path) {
+    outln!(
+        "\nresults: `volgrasp show {} STAGE` prints a stage's output; files under {}",
+        pipeline.display(),
+        cache.display()
+    );
+}
+
 fn render_report(report: &Report, wall: Option<f64>) -> String {
     use std::fmt::Write;
     let mut text = String::new();
