@@ -9,9 +9,13 @@ are assumed as fast as the machine that measured the stages. This is a simulatio
 run on N nodes: one node exists here.
 
     python3 bench/slurm_nodes.py pipelines/quickstart.toml [OVERHEAD_S]
+
+`VOLGRASP_BIN` names another build (e.g. one with `--features tch`, whose trainings the
+cache holds) and `VOLGRASP_CACHE` another cache.
 """
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -20,7 +24,8 @@ HEAVY = {"rgan.train", "reconstruct", "grasp.train", "grasp.eval"}
 
 
 def volgrasp(*args):
-    return subprocess.run(["target/release/volgrasp", *args], check=True, capture_output=True, text=True).stdout
+    program = os.environ.get("VOLGRASP_BIN", "target/release/volgrasp")
+    return subprocess.run([program, *args], check=True, capture_output=True, text=True).stdout
 
 
 def simulate(stages, edges, nodes, overhead, local_slots=2):
