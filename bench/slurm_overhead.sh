@@ -3,9 +3,10 @@
 # a chain of N jobs that each compute nothing (a job starts when the one before it ended),
 # so the wall time divided by N is what a job costs beyond its work.
 #   volgrasp:  objects, then N `split` stages with resources = { job = true }, --executor slurm
-#   Snakemake: N rules in a chain, `--executor cluster-generic` submitting with sbatch and
-#              polling squeue; its Slurm plugin polls with sacct, which needs Slurm's
-#              accounting database, and the single-node cluster here runs without one.
+#   Snakemake: N rules in a chain, on its own Slurm executor plugin (2.8.0; it polls with
+#              squeue here, since the single-node cluster has no accounting database for
+#              sacct), and on `--executor cluster-generic` submitting with sbatch and
+#              polling squeue through a status script.
 # Needs a running cluster (.ci/start-slurm). Installs Snakemake into bench/.venv-snakemake.
 # Usage: bash bench/slurm_overhead.sh [N]
 set -euo pipefail
@@ -14,9 +15,10 @@ n="${1:-10}"
 cd "$root"
 cargo build --release -q
 venv="$root/bench/.venv-snakemake"
-[ -x "$venv/bin/snakemake" ] || {
+[ -d "$venv/lib/python3.11/site-packages/snakemake_executor_plugin_slurm" ] || {
   python3 -m venv "$venv"
-  "$venv/bin/pip" install -q "snakemake==9.27.1" "snakemake-executor-plugin-cluster-generic==1.0.9"
+  "$venv/bin/pip" install -q "snakemake==9.27.1" "snakemake-executor-plugin-cluster-generic==1.0.9" \
+    "snakemake-executor-plugin-slurm==2.8.0"
 }
 work="$(mktemp -d -p "$root/target")" # a folder the Slurm node sees (here: the same machine)
 trap 'rm -rf "$work"' EXIT
@@ -55,17 +57,22 @@ chmod +x status.sh
 smk() { # Snakemake on Slurm with extra flags; prints the wall seconds
   rm -rf out* slurm-*.out .snakemake
   local s=$(date +%s.%N)
-  "$venv/bin/snakemake" -j 4 --executor cluster-generic \
-    --cluster-generic-submit-cmd "sbatch --parsable --mem=500M --time=5" \
-    --cluster-generic-status-cmd ./status.sh "$@" > /dev/null 2>&1
+  "$venv/bin/snakemake" -j 4 "$@" > /dev/null 2>&1
   echo "$(date +%s.%N) - $s" | bc
 }
+generic=(--executor cluster-generic --cluster-generic-submit-cmd "sbatch --parsable --mem=500M --time=5"
+  --cluster-generic-status-cmd ./status.sh)
+plugin=(--executor slurm --slurm-status-command squeue --default-resources mem_mb=500 runtime=5 slurm_partition=main)
 # Snakemake's first job (out0) is a job too: n + 1 jobs, as volgrasp's chain runs s0 here.
-smk_default=$(smk)
-smk_fast=$(smk --seconds-between-status-checks 0 --latency-wait 0)
+smk_default=$(smk "${generic[@]}")
+smk_fast=$(smk "${generic[@]}" --seconds-between-status-checks 0 --latency-wait 0)
+plugin_default=$(smk "${plugin[@]}")
+plugin_fast=$(smk "${plugin[@]}" --slurm-init-seconds-before-status-checks 1 --seconds-between-status-checks 0 --latency-wait 0)
 
 per() { printf '%.2f' "$(echo "$1 / $2" | bc -l)"; }
 echo "a chain of $n jobs on Slurm (wall s, and per job):"
 echo "  volgrasp --executor slurm                          $(printf '%6.1f' "$vg") s   $(per "$vg" "$n") s/job"
 echo "  snakemake cluster-generic, default polling         $(printf '%6.1f' "$smk_default") s   $(per "$smk_default" $((n + 1))) s/job"
 echo "  snakemake, --seconds-between-status-checks 0 --latency-wait 0  $(printf '%6.1f' "$smk_fast") s   $(per "$smk_fast" $((n + 1))) s/job"
+echo "  snakemake slurm plugin, default polling            $(printf '%6.1f' "$plugin_default") s   $(per "$plugin_default" $((n + 1))) s/job"
+echo "  snakemake slurm plugin, --slurm-init-seconds-before-status-checks 1 --seconds-between-status-checks 0 --latency-wait 0  $(printf '%6.1f' "$plugin_fast") s   $(per "$plugin_fast" $((n + 1))) s/job"
