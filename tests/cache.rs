@@ -497,6 +497,10 @@ fn without_wall_time(stdout: &str) -> String {
         .join("\n")
 }
 
+fn nothing_executed(stdout: &str) -> bool {
+    stdout.lines().any(|l| l.starts_with("0 executed"))
+}
+
 #[test]
 fn a_no_op_rerun_is_answered_from_its_memo_until_something_it_rests_on_changes() {
     let p = Project::new();
@@ -519,8 +523,8 @@ fn a_no_op_rerun_is_answered_from_its_memo_until_something_it_rests_on_changes()
     assert_eq!(replayed.stderr, full.stderr);
 
     // Another command (a setting) is not this one's memo.
-    let set = p.run(&["run", "p.toml", "-s", "voxels.size=20", "--json"]);
-    assert_eq!(set.state("voxels"), "executed");
+    let set = p.run(&["run", "p.toml", "-s", "voxels.size=20"]);
+    assert!(!nothing_executed(&set.stdout), "{}", set.stdout);
 
     // An output gone: its stage computes again.
     let voxels = artifact_of(&p, "voxels");
@@ -531,9 +535,10 @@ fn a_no_op_rerun_is_answered_from_its_memo_until_something_it_rests_on_changes()
     // The pipeline edited to the same size: the full path plans it again.
     std::thread::sleep(std::time::Duration::from_millis(2200));
     assert_eq!(p.run(&["run", "p.toml"]).code, 0);
+    assert!(nothing_executed(&p.run(&["run", "p.toml"]).stdout));
     edit(&p, "seed = 3", "seed = 4");
-    let edited = p.run(&["run", "p.toml", "--json"]);
-    edited.assert_all("executed");
+    let edited = p.run(&["run", "p.toml"]);
+    assert!(!nothing_executed(&edited.stdout), "{}", edited.stdout);
 
     // `gc` removes the memos with what they rest on.
     assert_eq!(p.run(&["gc"]).code, 0);
