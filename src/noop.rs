@@ -139,7 +139,11 @@ pub fn remember(cache: &Cache, command: &Command, plan: &Plan, report: &Report) 
             return None;
         }
         let mut paths = vec![
-            cache.run_path(&plan.pipeline, &run::record_file(plan), plan.variant_label()),
+            cache.run_path(
+                &plan.pipeline,
+                &run::record_file(plan),
+                plan.variant_label(),
+            ),
             cache.report_stamp(&plan.pipeline, plan.variant_label()),
         ];
         let (mut stages, mut warnings) = (Vec::new(), Vec::new());
@@ -147,7 +151,12 @@ pub fn remember(cache: &Cache, command: &Command, plan: &Plan, report: &Report) 
             let key = s.key.as_deref()?;
             let manifest = cache.manifest(key)?;
             paths.push(cache.manifest_path(key));
-            paths.extend(manifest.outputs.values().map(|a| cache.artifact_path(&a.hash)));
+            paths.extend(
+                manifest
+                    .outputs
+                    .values()
+                    .map(|a| cache.artifact_path(&a.hash)),
+            );
             warnings.extend(run::cached_warning(&s.name, &manifest));
             stages.push(MemoStage {
                 name: s.name.clone(),

@@ -519,7 +519,10 @@ fn a_no_op_rerun_is_answered_from_its_memo_until_something_it_rests_on_changes()
     let replayed = p.run(&["run", "p.toml"]);
     assert_eq!(replayed.code, 0, "{}", replayed.stderr);
     assert!(!p.path("cache/tmp").exists(), "the memo answered");
-    assert_eq!(without_wall_time(&replayed.stdout), without_wall_time(&full.stdout));
+    assert_eq!(
+        without_wall_time(&replayed.stdout),
+        without_wall_time(&full.stdout)
+    );
     assert_eq!(replayed.stderr, full.stderr);
 
     // Another command (a setting) is not this one's memo.
