@@ -500,13 +500,17 @@ pub fn train(
                 p.free_space,
             )?,
         };
+        // With no validation objects the IoU is undefined (NaN), not a score to print.
+        let validation_note = match entry.validation_iou {
+            iou if iou.is_nan() => "no validation objects".to_string(),
+            iou => format!("validation IoU {:.1} %", 100.0 * iou),
+        };
         ctx.note(&format!(
-            "epoch {epoch}/{}: reconstruction {:.4}, adversarial {:+.4}, discriminator {:+.4}, validation IoU {:.1} %",
+            "epoch {epoch}/{}: reconstruction {:.4}, adversarial {:+.4}, discriminator {:+.4}, {validation_note}",
             p.epochs,
             entry.reconstruction_loss,
             entry.adversarial_loss,
             entry.discriminator_loss,
-            100.0 * entry.validation_iou
         ));
         log.push(entry);
         if kept_epoch(&log) == epoch {
