@@ -120,19 +120,42 @@ impl Folder {
     /// for files whose loss costs only time, such as the no-op memos. A crash can leave
     /// one empty or cut short, which reads as no memo.
     pub fn put_unsynced(&self, name: &str, bytes: &[u8]) -> Result<(), CacheError> {
+        self.write_whole(name, bytes, false)
+    }
+
+    /// Writes `name` through an exclusively created temporary file (two processes cannot
+    /// share one, and it is removed if the write fails) and a rename; `durable` waits for
+    /// the disk to hold the bytes, the rename and any new folder.
+    fn write_whole(&self, name: &str, bytes: &[u8], durable: bool) -> Result<(), CacheError> {
         let path = self.path(name);
         let dir = path.parent().expect("cache paths have a parent");
-        fs::create_dir_all(dir).map_err(io_err(dir))?;
+        if !dir.is_dir() {
+            fs::create_dir_all(dir).map_err(io_err(dir))?;
+            if let Some(parent) = dir.parent().filter(|_| durable) {
+                sync_dir(parent);
+            }
+        }
         let tmp = self.root.join("tmp");
         let mut temp = tempfile::Builder::new()
             .suffix(".tmp")
             .tempfile_in(&tmp)
             .map_err(io_err(&tmp))?;
-        temp.write_all(bytes).map_err(io_err(temp.path()))?;
+        temp.write_all(bytes)
+            .and_then(|_| {
+                if durable {
+                    temp.as_file().sync_all()
+                } else {
+                    Ok(())
+                }
+            })
+            .map_err(io_err(temp.path()))?;
         temp.persist(&path).map_err(|e| CacheError::Io {
             path: path.display().to_string(),
             source: e.error,
         })?;
+        if durable {
+            sync_dir(dir);
+        }
         Ok(())
     }
 
@@ -198,33 +221,8 @@ impl Store for Folder {
         Ok(true)
     }
 
-    /// The temporary file is created exclusively (two processes cannot share one) and
-    /// removed if the write fails.
     fn put(&self, name: &str, bytes: &[u8]) -> Result<(), CacheError> {
-        let path = self.path(name);
-        let dir = path.parent().expect("cache paths have a parent");
-        if !dir.is_dir() {
-            fs::create_dir_all(dir).map_err(io_err(dir))?;
-            // Make the new shard folder itself durable.
-            if let Some(parent) = dir.parent() {
-                sync_dir(parent);
-            }
-        }
-        let tmp = self.root.join("tmp");
-        let mut temp = tempfile::Builder::new()
-            .suffix(".tmp")
-            .tempfile_in(&tmp)
-            .map_err(io_err(&tmp))?;
-        temp.write_all(bytes)
-            .and_then(|_| temp.as_file().sync_all())
-            .map_err(io_err(temp.path()))?;
-        temp.persist(&path).map_err(|e| CacheError::Io {
-            path: path.display().to_string(),
-            source: e.error,
-        })?;
-        // Make the rename itself durable.
-        sync_dir(dir);
-        Ok(())
+        self.write_whole(name, bytes, true)
     }
 
     fn delete(&self, name: &str) -> Result<(), CacheError> {
