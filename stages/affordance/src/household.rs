@@ -186,8 +186,9 @@ pub fn build(class: &str, rng: &mut ChaCha8Rng, s: usize) -> Vec<(u8, Mesh)> {
         }
         "lid" => {
             let r = u(0.06, 0.1);
+            // Lifted by its knob: the disc is wider than any hand opens.
             vec![
-                (LIFT, cylinder(r, 0.0, 0.008, s)),
+                (NONE, cylinder(r, 0.0, 0.008, s)),
                 (LIFT, cylinder(0.012, 0.0, 0.03, s)),
             ]
         }
@@ -304,8 +305,25 @@ pub fn grasp_on(part: &Mesh, object: &Mesh, label: u8) -> ([f64; 3], [f64; 4], V
             out = Vector3::z() - long * long.z;
         }
     }
+    // Objects stand on a table (z up), so nothing is grasped from below. A wrap goes
+    // around the part from the side, along the axis the whole object is narrower in (a
+    // pot's handles stick out along the other); a lift comes from above when the part is
+    // not off to a side.
+    if label != PRESS && (label == WRAP || out.z < 0.0) {
+        out.z = 0.0;
+    }
     if out.norm() < 0.01 {
-        out = Vector3::x();
+        out = match label {
+            WRAP => {
+                let (lo, hi) = object.bounds().unwrap();
+                if hi[1] - lo[1] < hi[0] - lo[0] - 0.005 {
+                    Vector3::y()
+                } else {
+                    Vector3::x()
+                }
+            }
+            _ => Vector3::x(),
+        };
     }
     let (out, surface) = if label == PRESS {
         press_side(part, object, &extent, &(pc - oc))

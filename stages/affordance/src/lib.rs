@@ -101,7 +101,8 @@ impl Stage for Kb {
     type Params = KbParams;
     const KIND: &'static str = "kb";
     // 3: `parts` covers the held-out queries too. 4: long handles are grasped from the side.
-    const VERSION: u32 = 4;
+    // 5: nothing is grasped from below, wraps come from the side, a lid is lifted by its knob.
+    const VERSION: u32 = 5;
     const DOC: &'static str = "The AffordPose knowledge base: interactions read from the published layout (the built-in household set is written in that format and read back by the same loader), regrouped into the tasks handle_grasp, wrap_grasp, lift and press, with area-uniform surface samples per object and part.";
     const INPUTS: &'static [Slot] = &[];
     const OUTPUTS: &'static [Slot] = &[

@@ -4,7 +4,7 @@
 //! seeds of their own, not those of any pipeline's knowledge base, so tuning the hand on
 //! them never looks at a pipeline's test objects.
 //!
-//! cargo run --release -p volgrasp-grasp --example kb_grasps [OBJECTS_PER_CLASS] [TRIALS] [STANDOFF_M]
+//! cargo run --release -p volgrasp-grasp --example kb_grasps [OBJECTS_PER_CLASS] [TRIALS] [STANDOFF_M] [GUARDED_REACH_M]
 
 use std::collections::BTreeMap;
 
@@ -20,7 +20,7 @@ use volgrasp_grasp::{SimObject, Task, TrialParams, trial};
 fn main() {
     let mut args = std::env::args().skip(1).map(|a| {
         a.parse::<f64>()
-            .expect("numbers: OBJECTS_PER_CLASS TRIALS [STANDOFF_M]")
+            .expect("numbers: OBJECTS_PER_CLASS TRIALS [STANDOFF_M] [GUARDED_REACH_M]")
     });
     let per_class = args.next().unwrap_or(2.0) as usize;
     let trials = args.next().unwrap_or(5.0) as u64;
@@ -28,7 +28,10 @@ fn main() {
     if let Some(standoff) = args.next() {
         transfer.standoff_m = standoff;
     }
-    let params = TrialParams::default();
+    let mut params = TrialParams::default();
+    if let Some(reach) = args.next() {
+        params.guarded_reach_m = reach;
+    }
     let mut tally: BTreeMap<(String, String), (usize, usize, BTreeMap<String, usize>)> =
         BTreeMap::new();
     for class in household::CLASSES {

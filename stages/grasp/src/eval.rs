@@ -180,7 +180,8 @@ impl Stage for GraspEval {
     const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
     // 2: the SDH stands back from the human palm, presses with a straight finger, and
     // closes until its fingers touch. 3: the policies' tanh is computed as 2σ(2x) − 1.
-    const VERSION: u32 = 3;
+    // 4: the palm reaches on until the hand touches the object (`guarded_reach_m`).
+    const VERSION: u32 = 4;
     const DOC: &'static str = "Grasp success per task and method with 95 % Wilson intervals: each method's rank-1 retrieved grasp (transferred to the Schunk hand), and a random floor, tried `trials` times on every held-out object's true mesh in a rapier3d simulation.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(

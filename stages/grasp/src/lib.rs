@@ -102,6 +102,7 @@ mod tests {
         };
         let stopping = TrialParams {
             wrap_speed_rad_s: 0.0,
+            guarded_reach_m: 0.0,
             ..params.clone()
         };
         for seed in 0..5 {
@@ -111,6 +112,36 @@ mod tests {
             let stopped = trial(&object, &short, Task::Lift, &stopping, seed).unwrap();
             assert!(!stopped.success, "seed {seed}: {stopped:?}");
         }
+    }
+
+    #[test]
+    fn a_palm_planned_short_of_the_object_reaches_on_until_the_hand_touches_it() {
+        let params = TrialParams {
+            guarded_reach_m: 0.1,
+            ..TrialParams::default()
+        };
+        let object =
+            SimObject::new("cylinder", &cylinder(), Vec::new(), params.density_kg_m3).unwrap();
+        // Where the palm stopped, beyond the planned pose along the approach.
+        let reach = |lift: f64, params: &TrialParams| {
+            let mut grasp = wrap_around_the_top(0.0);
+            grasp.palm[11] += lift;
+            let mut scene = trial::Scene::new(&object, &grasp, Task::Lift, params, 0).unwrap();
+            let (.., offset) = scene.grip();
+            offset.z as f64 - params.approach_m
+        };
+        // Planned where the fingers already touch: it stops there.
+        assert!(reach(0.0, &params).abs() < 1e-6);
+        // 30 cm above the top, nothing is within reach: it goes the whole way.
+        assert!((reach(0.3, &params) - 0.1).abs() < 1e-6);
+        // 6 cm higher, it stops partway down, where the hand meets the top.
+        let partway = reach(0.06, &params);
+        assert!(partway > 0.02 && partway < 0.09, "{partway}");
+        let stopping = TrialParams {
+            guarded_reach_m: 0.0,
+            ..params.clone()
+        };
+        assert!(reach(0.06, &stopping).abs() < 1e-6);
     }
 
     #[test]

@@ -68,7 +68,7 @@ pub fn observe(
         perturb_m: 0.0,
         ..params.clone()
     };
-    let (_, contacts, _) = Scene::new(object, grasp, task, &still, 0)?.grip();
+    let (_, contacts, _, _) = Scene::new(object, grasp, task, &still, 0)?.grip();
     let c = object.centre();
     let relative = [0, 1, 2].map(|k| grasp.palm[k * 4 + 3] - c[k]);
     let distance = relative.iter().map(|x| x * x).sum::<f64>().sqrt();
@@ -216,8 +216,9 @@ impl Stage for GraspTrain {
     const KIND: &'static str = "grasp.train";
     const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
     // 2: the transfer and the trial of grasp.eval version 2. 3: the policies' tanh is
-    // computed as 2σ(2x) − 1 (other bytes, same function).
-    const VERSION: u32 = 3;
+    // computed as 2σ(2x) − 1 (other bytes, same function). 4: the trial of grasp.eval
+    // version 4.
+    const VERSION: u32 = 4;
     const DOC: &'static str = "PPO refinement of retrieved grasps (the paper's §II-C): per task, a policy conditioned on the object moves the grasp point within ±3 cm and the Schunk hand's 8 joint targets, rewarded 1 when the trial on the true mesh succeeds; trained on the training split's objects.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(

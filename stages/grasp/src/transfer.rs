@@ -11,8 +11,10 @@
 //!   AffordPose's own wrist frame was not checked against this convention.
 //! - **Standoff.** A human palm grasps close to the part; the SDH's fingers stand 17 mm
 //!   above its palm and are 155 mm long, so closing there they would push the object
-//!   away. Its palm stands `standoff_m` (default 6 cm) further back along the approach,
-//!   where the fingers, opened wide as the trial pre-shapes them, close around the part.
+//!   away. Its palm stands `standoff_m` (default 9 cm) further back along the approach,
+//!   where the fingers, opened wide as the trial pre-shapes them, close around a large
+//!   part; for a smaller one the trial's guarded reach (`guarded_reach_m`) moves the palm
+//!   on until the hand touches it.
 //! - **Fingers.** SDH finger 1 takes the index finger's two flexions (dofs 1, 2); finger 2
 //!   the mean of the middle, ring and little fingers' (4, 7, 10 and 5, 8, 11); the thumb its
 //!   last two flexions (14, 15). The knuckles take the spread between index and little
@@ -40,7 +42,8 @@ use crate::trial::{Grasp, Task};
 #[serde(default, deny_unknown_fields)]
 pub struct TransferParams {
     /// How much further back along the approach than the human palm the SDH's palm stands,
-    /// in metres (default 0.06).
+    /// in metres (default 0.09; the trial's guarded reach brings it up to 6 cm closer where
+    /// it touches nothing).
     pub standoff_m: f64,
     /// Where a press's fingertip goes: this far ahead of the human palm along its approach
     /// (default 0.01, where the built-in knowledge base has the part's surface).
@@ -50,7 +53,7 @@ pub struct TransferParams {
 impl Default for TransferParams {
     fn default() -> Self {
         TransferParams {
-            standoff_m: 0.06,
+            standoff_m: 0.09,
             press_reach_m: 0.01,
         }
     }
@@ -163,9 +166,9 @@ mod tests {
         dofs[9] = 0.2;
         let (transfer, hand) = (TransferParams::default(), HandParams::default());
         let g = from_knowledge_base(&palm, &dofs, Task::Lift, &transfer, &hand).unwrap();
-        // 6 cm further back along the approach (−z): up.
+        // 9 cm further back along the approach (−z): up.
         assert_eq!([g.palm[3], g.palm[7]], [1.0, 2.0]);
-        assert!((g.palm[11] - 3.06).abs() < 1e-12);
+        assert!((g.palm[11] - 3.09).abs() < 1e-12);
         assert_eq!([g.palm[2], g.palm[6], g.palm[10]], [0.0, 0.0, -1.0]);
         // Still a rotation: x × y = z.
         let col = |c: usize| [g.palm[c], g.palm[4 + c], g.palm[8 + c]];

@@ -9,7 +9,8 @@
 //! planned for the unperturbed object, so a trial tests how robust the grasp is.
 //!
 //! Phases: settle (the object comes to rest, the hand opens at the pre-grasp pose,
-//! `approach_m` back along its approach), approach (the palm moves to the grasp pose),
+//! `approach_m` back along its approach), approach (the palm moves to the grasp pose, and
+//! on until the hand touches the object, at most `guarded_reach_m` further),
 //! close (each flex joint from the pre-shape to its target; then, except for a press, each
 //! joint whose phalanges touch nothing closes on until they touch the object, as a hand
 //! with tactile pads does, and holds `squeeze_rad` past where they touched; then a short
@@ -95,6 +96,12 @@ pub struct TrialParams {
     pub approach_m: f64,
     /// Time to move the palm to the grasp pose (default 0.5 s).
     pub approach_s: f64,
+    /// A palm that reaches the grasp pose without the hand touching the object goes on
+    /// along its approach, at the approach's speed, until the hand touches it or it has
+    /// gone this far (default 0.06 m), as an arm's guarded move does: a grasp planned to
+    /// stand back for a large part still closes on a small one. Not for a press, which is
+    /// placed exactly. 0 stops at the grasp pose.
+    pub guarded_reach_m: f64,
     /// The pre-shape while the palm approaches: the proximal and distal flex of each finger
     /// (default −0.6 and 0.3 rad: opened wide, tips turned in), or its targets where those
     /// are more open; the knuckles stand at their targets. A press keeps its targets
@@ -146,6 +153,7 @@ impl Default for TrialParams {
             settle_s: 0.3,
             approach_m: 0.1,
             approach_s: 0.5,
+            guarded_reach_m: 0.06,
             preshape_rad: [-0.6, 0.3],
             close_s: 0.6,
             wrap_speed_rad_s: 2.0,
@@ -188,6 +196,7 @@ impl TrialParams {
             ("perturb_m", self.perturb_m),
             ("settle_s", self.settle_s),
             ("approach_m", self.approach_m),
+            ("guarded_reach_m", self.guarded_reach_m),
             ("wrap_speed_rad_s", self.wrap_speed_rad_s),
             ("squeeze_rad", self.squeeze_rad),
             ("hold_s", self.hold_s),
@@ -416,6 +425,8 @@ pub struct Scene<'o> {
     grasp: Grasp,
     task: Task,
     palm_start: Pose,
+    /// The palm's offset along its approach that the motors were last driven to.
+    palm_offset: Vector,
     steps: u64,
 }
 
@@ -491,6 +502,7 @@ impl<'o> Scene<'o> {
             grasp: grasp.clone(),
             task,
             palm_start,
+            palm_offset: Vector::ZERO,
             steps: 0,
         })
     }
@@ -516,6 +528,7 @@ impl<'o> Scene<'o> {
             let joints: Joints =
                 std::array::from_fn(|i| joints0[i] + (joints1[i] - joints0[i]) * t);
             self.hand.drive(&mut self.world, offset, &joints);
+            self.palm_offset = offset;
             self.step();
             if !watch(self) {
                 return;
@@ -582,18 +595,49 @@ impl<'o> Scene<'o> {
         c
     }
 
-    /// Settles the object, brings the palm to the grasp pose and closes the fingers; returns
-    /// where the object settled, the contacts once the fingers have closed and the joint
-    /// targets the hand then holds.
-    pub fn grip(&mut self) -> (Vector, Contacts, Joints) {
+    /// Whether some part of the hand (the palm too) touches the object after the last step.
+    fn hand_touches_object(&self) -> bool {
+        let object = self.object_collider;
+        self.world
+            .narrow_phase
+            .contact_pairs_with(object)
+            .any(|pair| {
+                let other = if pair.collider1 == object {
+                    pair.collider2
+                } else {
+                    pair.collider1
+                };
+                self.hand.part_of(other).is_some() && pair.has_any_active_contact()
+            })
+    }
+
+    /// Settles the object, brings the palm to the grasp pose (and on, see
+    /// `guarded_reach_m`) and closes the fingers; returns where the object settled, the
+    /// contacts once the fingers have closed, the joint targets the hand then holds and the
+    /// palm's offset along its approach where it stopped.
+    pub fn grip(&mut self) -> (Vector, Contacts, Joints, Vector) {
         let p = self.params.clone();
         let target = clamp_to_limits(&self.grasp.joints);
         let open = preshape(&target, self.task, &p);
         let zero = Vector::ZERO;
-        let at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
+        let mut at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
         self.move_for(p.settle_s, (zero, open), (zero, open), |_| true);
         let settled = self.object_centre();
-        self.move_for(p.approach_s, (zero, open), (at_grasp, open), |_| true);
+        let mut touched = false;
+        self.move_for(p.approach_s, (zero, open), (at_grasp, open), |s| {
+            touched |= s.hand_touches_object();
+            true
+        });
+        if !touched && self.task != Task::Press && p.guarded_reach_m > 0.0 {
+            let seconds = p.approach_s * p.guarded_reach_m / p.approach_m.max(1e-3);
+            let deepest = at_grasp + Vector::new(0.0, 0.0, p.guarded_reach_m as Real);
+            let mut reached = at_grasp;
+            self.move_for(seconds, (at_grasp, open), (deepest, open), |s| {
+                reached = s.palm_offset;
+                !s.hand_touches_object()
+            });
+            at_grasp = reached;
+        }
         self.move_for(p.close_s, (at_grasp, open), (at_grasp, target), |_| true);
         // A press keeps its posture: a finger that closed on the part could not push it.
         let target = if self.task == Task::Press {
@@ -603,7 +647,7 @@ impl<'o> Scene<'o> {
         };
         let hold = (at_grasp, target);
         self.move_for(p.close_s / 4.0, hold, hold, |_| true);
-        (settled, self.contacts(), target)
+        (settled, self.contacts(), target, at_grasp)
     }
 
     /// Closes each flex joint further, at `wrap_speed_rad_s`, until the phalanges it moves
@@ -659,8 +703,7 @@ impl<'o> Scene<'o> {
     pub fn run(mut self) -> Outcome {
         let task = self.task;
         let p = self.params.clone();
-        let at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
-        let (settled, closed, target) = self.grip();
+        let (settled, closed, target, at_grasp) = self.grip();
         let on_part = if closed.total > 0.0 {
             closed.on_part / closed.total
         } else {
