@@ -57,8 +57,7 @@ fn main() {
                     Translation3::from(i.palm_translation),
                     UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
                 ));
-                let grasp =
-                    from_knowledge_base(&palm, &i.dofs, task, &transfer, &params.hand).unwrap();
+                let grasp = from_knowledge_base(&palm, &i.dofs, task, &transfer, &params).unwrap();
                 let entry = tally
                     .entry((class.to_string(), task.name().to_string()))
                     .or_default();

@@ -21,7 +21,6 @@ use volgrasp_api::{
     limits, list_column, list_values, report,
 };
 
-use crate::hand::HandParams;
 use crate::refine::Policies;
 use crate::transfer::{TransferParams, from_knowledge_base, random_near};
 use crate::trial::{Grasp, Outcome, SimObject, Task, TrialParams, trial};
@@ -144,7 +143,7 @@ pub(crate) fn objects_in(
 pub(crate) fn best_matches(
     table: &arrow_array::RecordBatch,
     transfer: &TransferParams,
-    hand: &HandParams,
+    trial: &TrialParams,
 ) -> Result<BTreeMap<(String, Task), Grasp>, StageError> {
     let ids = column::<StringArray>(table, "query_id")?;
     let tasks = column::<StringArray>(table, "task")?;
@@ -161,7 +160,7 @@ pub(crate) fn best_matches(
         }
         let palm = list_values::<Float64Type>(palms, r)?;
         let dofs = list_values::<Float64Type>(dofs, r)?;
-        let grasp = from_knowledge_base(palm, dofs, task, transfer, hand)
+        let grasp = from_knowledge_base(palm, dofs, task, transfer, trial)
             .ok_or_else(|| {
                 StageError::msg(format!(
                     "the match for `{}` ({}) has a palm pose or joint values that are not 16 finite numbers",
@@ -181,7 +180,8 @@ impl Stage for GraspEval {
     // 2: the SDH stands back from the human palm, presses with a straight finger, and
     // closes until its fingers touch. 3: the policies' tanh is computed as 2σ(2x) − 1.
     // 4: the palm reaches on until the hand touches the object (`guarded_reach_m`).
-    const VERSION: u32 = 4;
+    // 5: a grasp from above is a pinch.
+    const VERSION: u32 = 5;
     const DOC: &'static str = "Grasp success per task and method with 95 % Wilson intervals: each method's rank-1 retrieved grasp (transferred to the Schunk hand), and a random floor, tried `trials` times on every held-out object's true mesh in a rapier3d simulation.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
@@ -321,7 +321,7 @@ impl Stage for GraspEval {
         let parts = parts_by_object(inputs.get("parts")?)?;
         let best: Vec<BTreeMap<(String, Task), Grasp>> = matches
             .iter()
-            .map(|m| best_matches(m, &p.transfer, &p.trial.hand))
+            .map(|m| best_matches(m, &p.transfer, &p.trial))
             .collect::<Result<_, _>>()?;
 
         // Which tasks each object affords, and its simulation model per task (the part

@@ -92,8 +92,13 @@ mod tests {
     #[test]
     fn fingers_aimed_short_of_the_object_close_on_until_they_touch() {
         // From 5 cm above the top, fingers aimed 0.1 rad open stand clear of the 5 cm
-        // cylinder: only closing until contact grips it.
-        let params = TrialParams::default();
+        // cylinder: only closing until contact grips it (a wrap, not a pinch, and without
+        // the guarded reach, which would bring the palm down to the top).
+        let params = TrialParams {
+            guarded_reach_m: 0.0,
+            pinch_cone_deg: 0.0,
+            ..TrialParams::default()
+        };
         let object =
             SimObject::new("cylinder", &cylinder(), Vec::new(), params.density_kg_m3).unwrap();
         let short = Grasp {
@@ -102,7 +107,6 @@ mod tests {
         };
         let stopping = TrialParams {
             wrap_speed_rad_s: 0.0,
-            guarded_reach_m: 0.0,
             ..params.clone()
         };
         for seed in 0..5 {
@@ -116,13 +120,15 @@ mod tests {
 
     #[test]
     fn a_palm_planned_short_of_the_object_reaches_on_until_the_hand_touches_it() {
+        // Wraps from above (pinching off), planned higher and higher over the cylinder.
         let params = TrialParams {
             guarded_reach_m: 0.1,
+            pinch_cone_deg: 0.0,
             ..TrialParams::default()
         };
         let object =
             SimObject::new("cylinder", &cylinder(), Vec::new(), params.density_kg_m3).unwrap();
-        // Where the palm stopped, beyond the planned pose along the approach.
+        // How far past the planned pose the palm stopped.
         let reach = |lift: f64, params: &TrialParams| {
             let mut grasp = wrap_around_the_top(0.0);
             grasp.palm[11] += lift;
@@ -142,6 +148,30 @@ mod tests {
             ..params.clone()
         };
         assert!(reach(0.06, &stopping).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_grasp_from_above_pinches_a_flat_bar_off_the_table() {
+        // A 2 cm wide, 1.4 cm tall bar lying on the table, approached from above as the
+        // transfer makes a pinch: parallel fingers close on it and lift it; aimed 10 cm off,
+        // they close on the table.
+        let params = TrialParams::default();
+        let bar = shapes::cuboid([-0.01, -0.06, 0.0], [0.01, 0.06, 0.014]);
+        let object = SimObject::new("bar", &bar, Vec::new(), params.density_kg_m3).unwrap();
+        let pinch = |dy: f64| Grasp {
+            palm: from_above(dy, 0.0, 0.114),
+            joints: [0.0, 0.6, -0.6, 0.0, 0.6, -0.6, 0.6, -0.6],
+        };
+        assert_eq!(
+            trial::Closing::of(Task::Lift, pinch(0.0).palm[10], &params),
+            trial::Closing::Pinch
+        );
+        for seed in 0..3 {
+            let held = trial(&object, &pinch(0.0), Task::Lift, &params, seed).unwrap();
+            assert!(held.success, "seed {seed}: {held:?}");
+            let off = trial(&object, &pinch(0.1), Task::Lift, &params, seed).unwrap();
+            assert!(!off.success, "seed {seed}: {off:?}");
+        }
     }
 
     #[test]

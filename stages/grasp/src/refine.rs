@@ -216,9 +216,9 @@ impl Stage for GraspTrain {
     const KIND: &'static str = "grasp.train";
     const RESOURCES: volgrasp_api::Resources = volgrasp_api::Resources::HEAVY;
     // 2: the transfer and the trial of grasp.eval version 2. 3: the policies' tanh is
-    // computed as 2σ(2x) − 1 (other bytes, same function). 4: the trial of grasp.eval
-    // version 4.
-    const VERSION: u32 = 4;
+    // computed as 2σ(2x) − 1 (other bytes, same function). 4 and 5: the trial of
+    // grasp.eval versions 4 and 5.
+    const VERSION: u32 = 5;
     const DOC: &'static str = "PPO refinement of retrieved grasps (the paper's §II-C): per task, a policy conditioned on the object moves the grasp point within ±3 cm and the Schunk hand's 8 joint targets, rewarded 1 when the trial on the true mesh succeeds; trained on the training split's objects.";
     const INPUTS: &'static [Slot] = &[
         Slot::new(
@@ -296,7 +296,7 @@ impl Stage for GraspTrain {
         let training = objects_in(inputs.get("split")?, &p.subset)?;
         let meshes = volgrasp_objects::read_meshes(inputs.get("objects")?)?;
         let parts = parts_by_object(inputs.get("parts")?)?;
-        let best = best_matches(inputs.get("matches")?, &p.transfer, &p.trial.hand)?;
+        let best = best_matches(inputs.get("matches")?, &p.transfer, &p.trial)?;
 
         let mut rows = PolicyRows::default();
         let mut log = LogRows::default();

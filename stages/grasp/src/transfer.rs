@@ -20,6 +20,11 @@
 //!   last two flexions (14, 15). The knuckles take the spread between index and little
 //!   finger (|dof 0 − dof 9|), clamped to 0…90°. In the trial the fingers then close until
 //!   they touch, so these targets are where closing starts from, not where it ends.
+//! - **Pinch.** A grasp from above (its approach within `pinch_cone_deg` of straight down) becomes a
+//!   parallel pinch: every finger's proximal flex 0.6 rad and its distal −0.6, so the tips
+//!   stay upright and slide inward along the table; the trial closes it as a pinch
+//!   ([`crate::trial::Closing::Pinch`]). A human hand picks a knife off a table with its
+//!   fingertips; the SDH's flexions, copied, would curl its fingers over the handle.
 //! - **Press.** A press is a fingertip on the part, not a grip: SDH finger 1 is held
 //!   straight with its tip where the human palm's approach meets the part (1 cm ahead of
 //!   the palm, where the knowledge base places it), the other fingers curled out of the way.
@@ -34,8 +39,8 @@ use rand_chacha::ChaCha8Rng;
 
 use serde::{Deserialize, Serialize};
 
-use crate::hand::{HandParams, JOINT_LIMITS, Joints, clamp_to_limits};
-use crate::trial::{Grasp, Task};
+use crate::hand::{JOINT_LIMITS, Joints, clamp_to_limits};
+use crate::trial::{Closing, Grasp, Task, TrialParams};
 
 /// How a knowledge-base grasp becomes an SDH grasp (see the module doc).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,6 +83,10 @@ impl TransferParams {
 /// Finger 1 straight, finger 2 and the thumb curled: the posture of a press.
 const PRESS_JOINTS: Joints = [0.0, 0.0, 0.0, 0.0, 1.5, 1.5, 1.5, 1.5];
 
+/// Each finger's proximal and distal flex when it pinches from above: the distal undoes the
+/// proximal, so the tips stay upright and low while they close.
+const PINCH_FLEX: [f64; 2] = [0.6, -0.6];
+
 /// The SDH grasp of `task` for a knowledge-base palm pose (row-major 4×4, object frame) and
 /// its 16 joint values. `None` when the joint values are fewer than 16 or not finite.
 pub fn from_knowledge_base(
@@ -85,7 +94,7 @@ pub fn from_knowledge_base(
     dofs: &[f64],
     task: Task,
     transfer: &TransferParams,
-    hand: &HandParams,
+    trial: &TrialParams,
 ) -> Option<Grasp> {
     if palm.len() != 16 || dofs.len() < 16 || palm.iter().chain(dofs).any(|x| !x.is_finite()) {
         return None;
@@ -103,7 +112,7 @@ pub fn from_knowledge_base(
     let axis = |row: usize, column: usize| rotation[row * 4 + column];
     let joints = if task == Task::Press {
         // The palm goes back by the straight fingertip's offset, so the tip lands on the part.
-        let tip = hand.straight_fingertip(0);
+        let tip = trial.hand.straight_fingertip(0);
         for row in 0..3 {
             let tip_in_object: f64 = (0..3).map(|k| axis(row, k) * tip[k]).sum();
             sdh[row * 4 + 3] += transfer.press_reach_m * axis(row, 2) - tip_in_object;
@@ -115,16 +124,21 @@ pub fn from_knowledge_base(
         }
         let mean = |i: [usize; 3]| i.iter().map(|&k| dofs[k]).sum::<f64>() / 3.0;
         let spread = (dofs[0] - dofs[9]).abs();
-        [
-            spread,
-            dofs[1],
-            dofs[2],
-            spread,
-            mean([4, 7, 10]),
-            mean([5, 8, 11]),
-            dofs[14],
-            dofs[15],
-        ]
+        if Closing::of(task, axis(2, 2), trial) == Closing::Pinch {
+            let [p, d] = PINCH_FLEX;
+            [spread, p, d, spread, p, d, p, d]
+        } else {
+            [
+                spread,
+                dofs[1],
+                dofs[2],
+                spread,
+                mean([4, 7, 10]),
+                mean([5, 8, 11]),
+                dofs[14],
+                dofs[15],
+            ]
+        }
     };
     Some(Grasp {
         palm: sdh,
@@ -151,11 +165,11 @@ mod tests {
 
     #[test]
     fn the_palm_keeps_its_approach_turns_about_it_and_stands_back() {
-        // A palm at (1, 2, 3) approaching along −z (turned 180° about x).
+        // A palm at (1, 2, 3) approaching along −y (turned 90° about x).
         let palm = [
             1.0, 0.0, 0.0, 1.0, //
-            0.0, -1.0, 0.0, 2.0, //
-            0.0, 0.0, -1.0, 3.0, //
+            0.0, 0.0, -1.0, 2.0, //
+            0.0, 1.0, 0.0, 3.0, //
             0.0, 0.0, 0.0, 1.0,
         ];
         let mut dofs = vec![0.0; 16];
@@ -164,12 +178,12 @@ mod tests {
         dofs[7] = 0.6;
         dofs[10] = 0.9;
         dofs[9] = 0.2;
-        let (transfer, hand) = (TransferParams::default(), HandParams::default());
-        let g = from_knowledge_base(&palm, &dofs, Task::Lift, &transfer, &hand).unwrap();
-        // 9 cm further back along the approach (−z): up.
-        assert_eq!([g.palm[3], g.palm[7]], [1.0, 2.0]);
-        assert!((g.palm[11] - 3.09).abs() < 1e-12);
-        assert_eq!([g.palm[2], g.palm[6], g.palm[10]], [0.0, 0.0, -1.0]);
+        let (transfer, trial) = (TransferParams::default(), TrialParams::default());
+        let g = from_knowledge_base(&palm, &dofs, Task::Lift, &transfer, &trial).unwrap();
+        // 9 cm further back along the approach (−y).
+        assert_eq!([g.palm[3], g.palm[11]], [1.0, 3.0]);
+        assert!((g.palm[7] - 2.09).abs() < 1e-12);
+        assert_eq!([g.palm[2], g.palm[6], g.palm[10]], [0.0, -1.0, 0.0]);
         // Still a rotation: x × y = z.
         let col = |c: usize| [g.palm[c], g.palm[4 + c], g.palm[8 + c]];
         let (x, y, z) = (col(0), col(1), col(2));
@@ -182,7 +196,19 @@ mod tests {
         assert!((g.joints[0] - 0.2).abs() < 1e-12 && g.joints[0] == g.joints[3]);
         assert_eq!(g.joints[1], 0.4);
         assert!((g.joints[4] - 0.6).abs() < 1e-12);
-        assert!(from_knowledge_base(&palm, &dofs[..15], Task::Lift, &transfer, &hand).is_none());
+        assert!(from_knowledge_base(&palm, &dofs[..15], Task::Lift, &transfer, &trial).is_none());
+
+        // The same palm turned to approach from above pinches with parallel fingers.
+        let from_above = [
+            1.0, 0.0, 0.0, 1.0, //
+            0.0, -1.0, 0.0, 2.0, //
+            0.0, 0.0, -1.0, 3.0, //
+            0.0, 0.0, 0.0, 1.0,
+        ];
+        let g = from_knowledge_base(&from_above, &dofs, Task::Lift, &transfer, &trial).unwrap();
+        assert!((g.palm[11] - 3.09).abs() < 1e-12);
+        let [p, d] = PINCH_FLEX;
+        assert_eq!(g.joints[1..], [p, d, g.joints[0], p, d, p, d]);
     }
 
     #[test]
@@ -193,10 +219,10 @@ mod tests {
             0.0, 0.0, 1.0, 0.3, //
             0.0, 0.0, 0.0, 1.0,
         ];
-        let (transfer, hand) = (TransferParams::default(), HandParams::default());
-        let g = from_knowledge_base(&palm, &[0.5; 16], Task::Press, &transfer, &hand).unwrap();
+        let (transfer, trial) = (TransferParams::default(), TrialParams::default());
+        let g = from_knowledge_base(&palm, &[0.5; 16], Task::Press, &transfer, &trial).unwrap();
         assert_eq!(g.joints, PRESS_JOINTS);
-        let tip = hand.straight_fingertip(0);
+        let tip = trial.hand.straight_fingertip(0);
         let tip_in_object: Vec<f64> = (0..3)
             .map(|row| {
                 g.palm[row * 4 + 3] + (0..3).map(|k| g.palm[row * 4 + k] * tip[k]).sum::<f64>()

@@ -14,7 +14,9 @@
 //! close (each flex joint from the pre-shape to its target; then, except for a press, each
 //! joint whose phalanges touch nothing closes on until they touch the object, as a hand
 //! with tactile pads does, and holds `squeeze_rad` past where they touched; then a short
-//! hold), then the task's test:
+//! hold), then the task's test. A grasp whose approach points down within
+//! `pinch_cone_deg` of the vertical is a pinch from above instead (see [`Closing`]).
+//! The tests:
 //!
 //! - `lift`: the palm rises `lift_m` in `lift_s` and holds still for `hold_s`. Success if the
 //!   object's centre has stayed within `slip_m` of where it was in the palm's frame when
@@ -102,6 +104,12 @@ pub struct TrialParams {
     /// stand back for a large part still closes on a small one. Not for a press, which is
     /// placed exactly. 0 stops at the grasp pose.
     pub guarded_reach_m: f64,
+    /// The pre-shape of a pinch from above: each finger's proximal and distal flex
+    /// (default −0.15 and 0.15 rad: slightly open, the tips pointing straight down).
+    pub pinch_preshape_rad: [f64; 2],
+    /// A grasp whose approach points down within this many degrees of the vertical is a
+    /// pinch from above ([`Closing::Pinch`]; default 35; 0 makes every grasp a wrap).
+    pub pinch_cone_deg: f64,
     /// The pre-shape while the palm approaches: the proximal and distal flex of each finger
     /// (default −0.6 and 0.3 rad: opened wide, tips turned in), or its targets where those
     /// are more open; the knuckles stand at their targets. A press keeps its targets
@@ -154,6 +162,8 @@ impl Default for TrialParams {
             approach_m: 0.1,
             approach_s: 0.5,
             guarded_reach_m: 0.06,
+            pinch_preshape_rad: [-0.15, 0.15],
+            pinch_cone_deg: 35.0,
             preshape_rad: [-0.6, 0.3],
             close_s: 0.6,
             wrap_speed_rad_s: 2.0,
@@ -197,6 +207,7 @@ impl TrialParams {
             ("settle_s", self.settle_s),
             ("approach_m", self.approach_m),
             ("guarded_reach_m", self.guarded_reach_m),
+            ("pinch_cone_deg", self.pinch_cone_deg),
             ("wrap_speed_rad_s", self.wrap_speed_rad_s),
             ("squeeze_rad", self.squeeze_rad),
             ("hold_s", self.hold_s),
@@ -224,14 +235,25 @@ impl TrialParams {
                 self.solver_iterations
             ));
         }
-        for (k, name) in ["proximal", "distal"].into_iter().enumerate() {
-            let [lo, hi] = JOINT_LIMITS[1];
-            if !(lo..=hi).contains(&self.preshape_rad[k]) {
-                return Err(format!(
-                    "`preshape_rad` {name} = {} must be within the flex limits {lo:.3}..={hi:.3}",
-                    self.preshape_rad[k]
-                ));
+        for (param, value) in [
+            ("preshape_rad", self.preshape_rad),
+            ("pinch_preshape_rad", self.pinch_preshape_rad),
+        ] {
+            for (k, name) in ["proximal", "distal"].into_iter().enumerate() {
+                let [lo, hi] = JOINT_LIMITS[1];
+                if !(lo..=hi).contains(&value[k]) {
+                    return Err(format!(
+                        "`{param}` {name} = {} must be within the flex limits {lo:.3}..={hi:.3}",
+                        value[k]
+                    ));
+                }
             }
+        }
+        if !(self.pinch_cone_deg <= 90.0) {
+            return Err(format!(
+                "`pinch_cone_deg` = {} must be at most 90 (degrees from straight down)",
+                self.pinch_cone_deg
+            ));
         }
         if !(0.0..=1.0).contains(&self.on_part_fraction) {
             return Err(format!(
@@ -421,9 +443,11 @@ pub struct Scene<'o> {
     object: &'o SimObject,
     object_body: RigidBodyHandle,
     object_collider: ColliderHandle,
+    table_collider: ColliderHandle,
     params: TrialParams,
     grasp: Grasp,
     task: Task,
+    closing: Closing,
     palm_start: Pose,
     /// The palm's offset along its approach that the motors were last driven to.
     palm_offset: Vector,
@@ -462,7 +486,7 @@ impl<'o> Scene<'o> {
 
         let table_groups =
             InteractionGroups::new(Group::GROUP_3, Group::ALL, InteractionTestMode::And);
-        world.insert(
+        let (_, table_collider) = world.insert(
             RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -0.05)),
             ColliderBuilder::cuboid(1.0, 1.0, 0.05)
                 .friction(params.table_friction as Real)
@@ -490,7 +514,9 @@ impl<'o> Scene<'o> {
         let palm_grasp = object.standing() * palm_in_object;
         let back = palm_grasp.rotation * Vector::new(0.0, 0.0, -params.approach_m as Real);
         let palm_start = Pose::from_parts(palm_grasp.translation + back, palm_grasp.rotation);
-        let open = preshape(&grasp.joints, task, params);
+        let approach = palm_start.rotation * Vector::Z;
+        let closing = Closing::of(task, approach.z as f64, params);
+        let open = preshape(&grasp.joints, closing, params);
         let hand = Hand::build(&mut world, &params.hand, palm_start, &open);
         Ok(Scene {
             world,
@@ -498,9 +524,11 @@ impl<'o> Scene<'o> {
             object,
             object_body,
             object_collider,
+            table_collider,
             params: params.clone(),
             grasp: grasp.clone(),
             task,
+            closing,
             palm_start,
             palm_offset: Vector::ZERO,
             steps: 0,
@@ -595,14 +623,14 @@ impl<'o> Scene<'o> {
         c
     }
 
-    /// Whether some part of the hand (the palm too) touches the object after the last step.
-    fn hand_touches_object(&self) -> bool {
-        let object = self.object_collider;
+    /// Whether some part of the hand (the palm too) touches `collider` (the object's or the
+    /// table's) after the last step.
+    fn hand_touches(&self, collider: ColliderHandle) -> bool {
         self.world
             .narrow_phase
-            .contact_pairs_with(object)
+            .contact_pairs_with(collider)
             .any(|pair| {
-                let other = if pair.collider1 == object {
+                let other = if pair.collider1 == collider {
                     pair.collider2
                 } else {
                     pair.collider1
@@ -618,32 +646,51 @@ impl<'o> Scene<'o> {
     pub fn grip(&mut self) -> (Vector, Contacts, Joints, Vector) {
         let p = self.params.clone();
         let target = clamp_to_limits(&self.grasp.joints);
-        let open = preshape(&target, self.task, &p);
+        let open = preshape(&target, self.closing, &p);
         let zero = Vector::ZERO;
-        let mut at_grasp = Vector::new(0.0, 0.0, p.approach_m as Real);
+        let planned = Vector::new(0.0, 0.0, p.approach_m as Real);
+        let deepest = planned + Vector::new(0.0, 0.0, p.guarded_reach_m as Real);
+        // The guarded part of the approach moves at the approach's speed.
+        let guarded_s = p.approach_s * p.guarded_reach_m / p.approach_m.max(1e-3);
         self.move_for(p.settle_s, (zero, open), (zero, open), |_| true);
         let settled = self.object_centre();
-        let mut touched = false;
-        self.move_for(p.approach_s, (zero, open), (at_grasp, open), |s| {
-            touched |= s.hand_touches_object();
-            true
-        });
-        if !touched && self.task != Task::Press && p.guarded_reach_m > 0.0 {
-            let seconds = p.approach_s * p.guarded_reach_m / p.approach_m.max(1e-3);
-            let deepest = at_grasp + Vector::new(0.0, 0.0, p.guarded_reach_m as Real);
-            let mut reached = at_grasp;
-            self.move_for(seconds, (at_grasp, open), (deepest, open), |s| {
-                reached = s.palm_offset;
-                !s.hand_touches_object()
-            });
-            at_grasp = reached;
+        let mut at_grasp = planned;
+        match self.closing {
+            Closing::Press => {
+                self.move_for(p.approach_s, (zero, open), (planned, open), |_| true);
+            }
+            Closing::Pinch => {
+                self.move_for(
+                    p.approach_s + guarded_s,
+                    (zero, open),
+                    (deepest, open),
+                    |s| {
+                        at_grasp = s.palm_offset;
+                        !(s.hand_touches(s.object_collider) || s.hand_touches(s.table_collider))
+                    },
+                );
+            }
+            Closing::Wrap => {
+                let mut touched = false;
+                self.move_for(p.approach_s, (zero, open), (planned, open), |s| {
+                    touched |= s.hand_touches(s.object_collider);
+                    true
+                });
+                if !touched && p.guarded_reach_m > 0.0 {
+                    self.move_for(guarded_s, (planned, open), (deepest, open), |s| {
+                        at_grasp = s.palm_offset;
+                        !s.hand_touches(s.object_collider)
+                    });
+                }
+            }
         }
         self.move_for(p.close_s, (at_grasp, open), (at_grasp, target), |_| true);
-        // A press keeps its posture: a finger that closed on the part could not push it.
-        let target = if self.task == Task::Press {
-            target
-        } else {
+        // A press keeps its posture (a finger that closed on the part could not push it),
+        // and a pinch its parallel fingers (closing on would lift the tips off the table).
+        let target = if self.closing == Closing::Wrap {
             self.close_until_contact(at_grasp, target)
+        } else {
+            target
         };
         let hold = (at_grasp, target);
         self.move_for(p.close_s / 4.0, hold, hold, |_| true);
@@ -788,18 +835,54 @@ impl<'o> Scene<'o> {
 /// The flex joints of fingers 1, 2 and the thumb, proximal then distal, in [`Joints`] order.
 const FLEX_JOINTS: [[usize; 2]; 3] = [[1, 2], [4, 5], [6, 7]];
 
-/// The posture of the hand while it approaches: for a press its targets; otherwise the
-/// knuckles at their targets and each finger's flex joints at `preshape_rad`, or at their
-/// targets where those are more open.
-pub fn preshape(target: &Joints, task: Task, params: &TrialParams) -> Joints {
-    let target = clamp_to_limits(target);
-    if task == Task::Press {
-        return target;
+/// How the hand comes to the object and closes on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Closing {
+    /// The fingers keep their targets throughout, and the palm stops at the grasp pose.
+    Press,
+    /// From above, as a parallel gripper picks a flat thing off a table: the tips point
+    /// straight down (`pinch_preshape_rad`), the palm comes down until the hand touches
+    /// the object or the table (at most `guarded_reach_m` past the grasp pose), and the
+    /// fingers close to their targets (the transfer makes them parallel: each distal flex
+    /// undoing its proximal one), the tips sliding inward along the table.
+    Pinch,
+    /// The palm to the grasp pose and on until the hand touches the object (the guarded
+    /// reach), then the fingers to their targets and on until they touch.
+    Wrap,
+}
+
+impl Closing {
+    /// The closing of `task` for a palm whose approach has vertical component `approach_z`.
+    pub fn of(task: Task, approach_z: f64, params: &TrialParams) -> Closing {
+        if task == Task::Press {
+            Closing::Press
+        } else if params.pinch_cone_deg > 0.0
+            && approach_z < -params.pinch_cone_deg.to_radians().cos()
+        {
+            Closing::Pinch
+        } else {
+            Closing::Wrap
+        }
     }
+}
+
+/// The posture of the hand while it approaches: for a press its targets; otherwise the
+/// knuckles at their targets and each finger's flex joints at `pinch_preshape_rad` for a
+/// pinch, or at `preshape_rad` or at their targets, whichever is more open, for a wrap.
+pub fn preshape(target: &Joints, closing: Closing, params: &TrialParams) -> Joints {
+    let target = clamp_to_limits(target);
     let mut open = target;
     for [proximal, distal] in FLEX_JOINTS {
-        open[proximal] = target[proximal].min(params.preshape_rad[0]);
-        open[distal] = target[distal].min(params.preshape_rad[1]);
+        let [p, d] = match closing {
+            Closing::Press => return target,
+            Closing::Pinch => params.pinch_preshape_rad,
+            Closing::Wrap => [
+                target[proximal].min(params.preshape_rad[0]),
+                target[distal].min(params.preshape_rad[1]),
+            ],
+        };
+        open[proximal] = p;
+        open[distal] = d;
     }
     open
 }
