@@ -288,8 +288,17 @@ impl Stage for RganTrain {
         let started = Instant::now();
         let trained = train(p, &config, &train_set, &validation, ctx, None)?;
         let kept = &trained.log[trained.kept_epoch as usize - 1];
+        let chosen = if validation.is_empty() {
+            "the last: no validation objects".to_string()
+        } else {
+            format!(
+                "IoU {:.1} % on {} validation objects",
+                100.0 * kept.validation_iou,
+                validation.len()
+            )
+        };
         let summary = format!(
-            "{} ({} generator parameters) trained {} epochs on {} objects in {:.0} s; kept epoch {} (reconstruction loss {:.4}, IoU {:.1} % on {} validation objects)",
+            "{} ({} generator parameters) trained {} epochs on {} objects in {:.0} s; kept epoch {} (reconstruction loss {:.4}, {chosen})",
             config.aggregation.name(),
             trained.generator.num_params(),
             p.epochs,
@@ -297,8 +306,6 @@ impl Stage for RganTrain {
             started.elapsed().as_secs_f64(),
             trained.kept_epoch,
             kept.reconstruction_loss,
-            100.0 * kept.validation_iou,
-            validation.len()
         );
         Ok(Outputs::new()
             .with(
