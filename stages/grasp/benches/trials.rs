@@ -15,7 +15,13 @@ fn main() {
         println!("benchmark skipped (run it with cargo bench)");
         return;
     }
-    let params = TrialParams::default();
+    // The MuJoCo script runs the wrap's phases: no pinch from above, no guarded reach (the
+    // fingers touch at the grasp pose, so it would not move anyway).
+    let params = TrialParams {
+        pinch_cone_deg: 0.0,
+        guarded_reach_m: 0.0,
+        ..TrialParams::default()
+    };
     let decomposition = Instant::now();
     let object = SimObject::new(
         "cylinder",
