@@ -306,9 +306,9 @@ pub fn grasp_on(part: &Mesh, object: &Mesh, label: u8) -> ([f64; 3], [f64; 4], V
         }
     }
     // Objects stand on a table (z up), so nothing is grasped from below. A wrap goes
-    // around the part from the side, along the axis the whole object is narrower in (a
-    // pot's handles stick out along the other); a lift comes from above when the part is
-    // not off to a side.
+    // around the part from the side, along the axis the whole object is narrower in when
+    // the part is not off to a side (a pot's handles stick out along the other); other
+    // grasps come from above only where the part sits above the object's centre.
     if label != PRESS && (label == WRAP || out.z < 0.0) {
         out.z = 0.0;
     }

@@ -20,11 +20,12 @@
 //!   last two flexions (14, 15). The knuckles take the spread between index and little
 //!   finger (|dof 0 − dof 9|), clamped to 0…90°. In the trial the fingers then close until
 //!   they touch, so these targets are where closing starts from, not where it ends.
-//! - **Pinch.** A grasp from above (its approach within `pinch_cone_deg` of straight down) becomes a
-//!   parallel pinch: every finger's proximal flex 0.6 rad and its distal −0.6, so the tips
-//!   stay upright and slide inward along the table; the trial closes it as a pinch
-//!   ([`crate::trial::Closing::Pinch`]). A human hand picks a knife off a table with its
-//!   fingertips; the SDH's flexions, copied, would curl its fingers over the handle.
+//! - **Pinch.** A grasp from above (its approach within `pinch_cone_deg` of straight
+//!   down) becomes a parallel pinch: every finger's proximal flex 0.6 rad and its distal
+//!   −0.6, so the tips stay upright and slide inward along the table; the trial closes it
+//!   as a pinch ([`crate::trial::Closing::Pinch`]). A human hand picks a knife off a table
+//!   with its fingertips; the SDH's flexions, copied, would curl its fingers over the
+//!   handle.
 //! - **Press.** A press is a fingertip on the part, not a grip: SDH finger 1 is held
 //!   straight with its tip where the human palm's approach meets the part (1 cm ahead of
 //!   the palm, where the knowledge base places it), the other fingers curled out of the way.
