@@ -110,10 +110,10 @@ pub struct TrialParams {
     /// A grasp whose approach points down within this many degrees of the vertical is a
     /// pinch from above ([`Closing::Pinch`]; default 35; 0 makes every grasp a wrap).
     pub pinch_cone_deg: f64,
-    /// The pre-shape while the palm approaches: the proximal and distal flex of each finger
-    /// (default −0.6 and 0.3 rad: opened wide, tips turned in), or its targets where those
-    /// are more open; the knuckles stand at their targets. A press keeps its targets
-    /// throughout.
+    /// The pre-shape while the palm approaches for a wrap: the proximal and distal flex of
+    /// each finger (default −0.6 and 0.3 rad: opened wide, tips turned in), or its targets
+    /// where those are more open; the knuckles stand at their targets. A press keeps its
+    /// targets throughout; a pinch uses `pinch_preshape_rad`.
     pub preshape_rad: [f64; 2],
     /// Time to close the fingers, after which they hold for a quarter of it (default 0.6 s).
     pub close_s: f64,
